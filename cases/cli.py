@@ -1,0 +1,55 @@
+"""``nsr-audit CASE``: sample a pair's systems and test every declared Lipschitz constant.
+
+Prints, per constant, the declared value, the largest ratio observed and where. An observed ratio above
+a declared constant proves the constant wrong: exit 1, naming it and the two points. Exit 0 when no
+constant is refuted (sampling cannot prove a constant right), 2 usage, 3 bad case reference.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("case")
+@click.option("--constants", default=None, help="Constant set: sound (default) or paper.")
+@click.option("--samples", type=click.IntRange(min=10), default=20000, show_default=True, help="Random pairs per constant.")
+@click.option("--rounds", type=click.IntRange(min=0), default=120, show_default=True, help="Local-search rounds.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
+def main(case, constants, samples, rounds, seed, as_json):
+    """Audit the declared Lipschitz constants of CASE (a built-in name, module:attr or file.py:attr)."""
+    import cases
+    from cases.audit import audit_pair
+
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        pair = cases.load(case, constants)
+    except cases.CaseError as exc:
+        console.print(f"nsr-audit: bad input: {exc}", markup=False)
+        sys.exit(3)
+    results = audit_pair(pair, samples=samples, rounds=rounds, seed=seed)
+    if as_json:
+        click.echo(json.dumps([r.to_json() for r in results], indent=2))
+    table = Table(title=f"{pair.name} ({pair.constants} constants)")
+    for col in ("system", "constant", "declared", "largest ratio seen", "verdict"):
+        table.add_column(col)
+    for r in results:
+        table.add_row(r.system, r.name, f"{r.declared:g}", f"{r.observed:.6g}", "[red]REFUTED[/red]" if r.refuted else "not refuted")
+    console.print(table)
+    refuted = [r for r in results if r.refuted]
+    for r in refuted:
+        console.print(
+            f"{r.system} {r.name} = {r.declared:g} is wrong: ratio {r.observed:.6g} between {r.point_a} and {r.point_b}",
+            markup=False,
+        )
+    sys.exit(1 if refuted else 0)
+
+
+if __name__ == "__main__":
+    main()

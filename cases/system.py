@@ -1,0 +1,174 @@
+"""Systems and pairs: the objects users write their own cases against.
+
+A system is a discrete-time control system S = (X, X0, U, f, h) whose dynamics are written once with
+the array module passed in (``xp`` is ``numpy`` or ``torch``), batch-first: states ``(N, n)``, inputs
+``(N, m)``, outputs ``(N, l)``. The certifier runs them under numpy, the trainer under torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+ArrayModule = Any
+StepFn = Callable[[Any, Any, ArrayModule], Any]
+OutputFn = Callable[[Any, ArrayModule], Any]
+ControllerFn = Callable[[Any, ArrayModule], Any]
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box ``{v : low <= v <= high}`` (closed), stored as float64 arrays."""
+
+    low: np.ndarray
+    high: np.ndarray
+
+    def __init__(self, low: Any, high: Any) -> None:
+        lo = np.atleast_1d(np.asarray(low, dtype=np.float64)).copy()
+        hi = np.atleast_1d(np.asarray(high, dtype=np.float64)).copy()
+        if lo.shape != hi.shape or lo.ndim != 1:
+            raise ValueError(f"box bounds must be 1-D of equal length, got {lo.shape} and {hi.shape}")
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("box bounds must be finite")
+        if np.any(lo > hi):
+            raise ValueError(f"box low must be <= high, got low={lo.tolist()} high={hi.tolist()}")
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        object.__setattr__(self, "low", lo)
+        object.__setattr__(self, "high", hi)
+
+    @property
+    def dim(self) -> int:
+        return int(self.low.shape[0])
+
+    @property
+    def width(self) -> np.ndarray:
+        return self.high - self.low
+
+    def contains(self, other: "Box") -> bool:
+        """True when ``other`` lies inside this box."""
+        return bool(np.all(other.low >= self.low) and np.all(other.high <= self.high))
+
+    def sample(self, rng: np.random.Generator, count: int) -> np.ndarray:
+        """Uniform samples, shape ``(count, dim)``."""
+        return rng.uniform(self.low, self.high, size=(count, self.dim))
+
+    def enlarged(self, margin: float) -> "Box":
+        return Box(self.low - margin, self.high + margin)
+
+    def to_json(self) -> dict:
+        return {"low": self.low.tolist(), "high": self.high.tolist()}
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, Box)
+            and np.array_equal(self.low, other.low)
+            and np.array_equal(self.high, other.high)
+        )
+
+    def __hash__(self) -> int:
+        return hash((tuple(self.low.tolist()), tuple(self.high.tolist())))
+
+    def __repr__(self) -> str:
+        return f"Box(low={self.low.tolist()}, high={self.high.tolist()})"
+
+
+@dataclass(frozen=True)
+class Lipschitz:
+    """Declared infinity-norm Lipschitz constants.
+
+    ``||f(x,u) - f(x',u')|| <= x ||x - x'|| + u ||u - u'||`` on ``X x U`` and
+    ``||h(x) - h(x')|| <= h ||x - x'||`` everywhere (outputs are compared at successor points that may
+    lie just outside the boxes, so output constants must hold globally).
+    """
+
+    x: float
+    u: float
+    h: float
+
+    def to_json(self) -> dict:
+        return {"x": self.x, "u": self.u, "h": self.h}
+
+
+@dataclass(frozen=True)
+class System:
+    """One discrete-time control system with declared Lipschitz constants.
+
+    ``output_coords`` is set when the output map is a coordinate projection ``h(x) = x[:, coords]``;
+    the certifier then enumerates only the cells near the relation instead of filtering a full grid.
+    """
+
+    name: str
+    states: Box
+    initial: Box
+    inputs: Box
+    step_fn: StepFn
+    output_fn: OutputFn
+    lipschitz: Lipschitz
+    output_dim: int
+    output_coords: tuple[int, ...] | None = None
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.initial.dim != self.states.dim:
+            raise ValueError(f"{self.name}: initial set has dim {self.initial.dim}, states {self.states.dim}")
+        if not self.states.contains(self.initial):
+            raise ValueError(f"{self.name}: initial set must lie inside the state set")
+        if self.output_coords is not None and len(self.output_coords) != self.output_dim:
+            raise ValueError(f"{self.name}: output_coords must have output_dim entries")
+
+    @property
+    def n(self) -> int:
+        return self.states.dim
+
+    @property
+    def m(self) -> int:
+        return self.inputs.dim
+
+    @property
+    def l(self) -> int:  # noqa: E743 - the paper's name for the output dimension
+        return self.output_dim
+
+    def step(self, x: Any, u: Any, xp: ArrayModule = np) -> Any:
+        """Successor states ``f(x, u)``: ``(N, n), (N, m) -> (N, n)``."""
+        return self.step_fn(x, u, xp)
+
+    def output(self, x: Any, xp: ArrayModule = np) -> Any:
+        """Outputs ``h(x)``: ``(N, n) -> (N, l)``."""
+        return self.output_fn(x, xp)
+
+
+def projection(coords: tuple[int, ...]) -> OutputFn:
+    """The output map ``x -> x[:, coords]`` (Lipschitz constant 1 in the infinity norm)."""
+    idx = list(coords)
+
+    def output(x: Any, xp: ArrayModule) -> Any:
+        return x[:, idx]
+
+    return output
+
+
+@dataclass(frozen=True)
+class Pair:
+    """A source system (simulator, simple model) and a target system (the real one).
+
+    ``defaults`` holds per-case settings for training and certification (epsilon, grid steps, ...);
+    ``constants`` names the constant set in use (``"sound"`` or ``"paper"``).
+    """
+
+    name: str
+    source: System
+    target: System
+    source_controller: ControllerFn
+    defaults: dict = field(default_factory=dict)
+    constants: str = "sound"
+    constant_sets: tuple[str, ...] = ("sound",)
+    source_file: str = ""
+    reference: str = ""
+
+    def __post_init__(self) -> None:
+        if self.source.l != self.target.l:
+            raise ValueError(f"{self.name}: source and target output dims differ")

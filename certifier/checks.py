@@ -1,0 +1,419 @@
+"""The checks C0-C3 of ../shared/spec/certificate.md, on NumPy arrays.
+
+Every comparison keeps the margin delta. Margins are reported with the sign convention "a check
+holds when its margin is >= 0" (C3 (d) and C2's z-part: "> 0"). A failure is *violated* when the
+radius-free version already fails at a centre that is itself a genuine counterexample, and
+*inconclusive* otherwise (the centre passes; the Lipschitz margin does not).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cases.audit import audit_system
+from cases.system import System
+from certifier.bounds import Bounds, lipschitz_bounds
+from certifier.cover import AxisGrid, TCover, witnesses
+from certifier.load import Loaded, with_spec
+from formats.model import clamp_range
+from formats.network import Network
+
+WORST = 5  # worst cells kept per check
+SUBCHECKS = ("b_domain", "c_output", "d_relation")
+
+
+@dataclass
+class CheckResult:
+    """The outcome of one check: passed or not, with the reasons, counts and worst cells."""
+
+    name: str
+    title: str
+    passed: bool | None  # None: not run (an earlier check failed)
+    reasons: list[str] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    margins: dict = field(default_factory=dict)
+    worst: dict = field(default_factory=dict)
+    details: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        status = "not run" if self.passed is None else ("pass" if self.passed else "fail")
+        return {
+            "name": self.name,
+            "title": self.title,
+            "status": status,
+            "reasons": self.reasons,
+            "counts": self.counts,
+            "margins": self.margins,
+            "worst": self.worst,
+            "details": self.details,
+        }
+
+
+@dataclass
+class Problem:
+    """Everything the grid checks need, built from the loaded files once C1 has passed."""
+
+    target: System
+    source: System
+    z: Network
+    k: Network
+    Lz: float
+    LK: float
+    eps: float
+    delta: float
+    tcover: TCover
+    ugrid: AxisGrid
+    ucentres: np.ndarray
+    rho: float
+    s0grid: AxisGrid
+    r0: float
+    witnesses: np.ndarray
+
+    @staticmethod
+    def build(loaded: Loaded, zb: Bounds, kb: Bounds) -> "Problem":
+        m = loaded.manifest
+        target = with_spec(loaded.pair.target, m.target)
+        source = with_spec(loaded.pair.source, m.source)
+        ugrid = AxisGrid.over(source.inputs, m.grid.input_step)
+        s0grid = AxisGrid.over(source.initial, m.grid.initial_step)
+        return Problem(
+            target=target,
+            source=source,
+            z=loaded.z,
+            k=loaded.k,
+            Lz=zb.used,
+            LK=kb.used,
+            eps=m.epsilon,
+            delta=m.delta,
+            tcover=TCover(target, source, m.grid.state_step, m.epsilon),
+            ugrid=ugrid,
+            ucentres=ugrid.all_centres(),
+            rho=ugrid.radius,
+            s0grid=s0grid,
+            r0=s0grid.radius,
+            witnesses=witnesses(target.initial, m.grid.witness_step, m.grid.witness_points),
+        )
+
+    def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
+        return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
+
+
+# --------------------------------------------------------------------------------------------- C0
+
+
+def check_c0(loaded: Loaded, problem_steps: dict) -> tuple[CheckResult, Bounds, Bounds]:
+    """Recompute L_z and L_K; check the output slack of the smallest cells."""
+    m = loaded.manifest
+    zb, kb = lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
+    t, s = m.target.lipschitz, m.source.lipschitz
+    r, rho = problem_steps["r"], problem_steps["rho"]
+    slack_used = t.h * t.x * r + s.h * (s.x * r + s.u * rho)
+    res = CheckResult("C0", "static: network bounds and output slack", True)
+    res.details = {
+        "L_z": zb.to_json(),
+        "L_K": kb.to_json(),
+        "L_V": zb.used / 4.0,
+        "claims": m.claims,
+        "output_slack": {"needed": slack_used, "epsilon": m.epsilon, "r": r, "rho": rho},
+    }
+    res.margins = {"output_slack": m.epsilon - slack_used}
+    if not slack_used < m.epsilon:
+        res.passed = False
+        res.reasons.append(
+            f"the smallest cells leave no output slack: L_h L_x r + L_hh (L_xh r + L_uh rho) = {slack_used:.6g} >= epsilon = {m.epsilon:g}"
+        )
+    for key, bound in (("L_z", zb), ("L_K", kb)):
+        claim = m.claims.get(key)
+        if claim is not None and claim < bound.used * (1 - 1e-9):
+            res.details.setdefault("notes", []).append(
+                f"the manifest claims {key} = {claim:.6g}, below the recomputed bound {bound.used:.6g} (claims are not used)"
+            )
+    return res, zb, kb
+
+
+# --------------------------------------------------------------------------------------------- C1
+
+
+def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
+    """Hashes, dimensions, box consistency, the clamp of K, and the audit of declared constants."""
+    m = loaded.manifest
+    pair = loaded.pair
+    res = CheckResult("C1", "inputs: hashes, dimensions, boxes, clamp, declared constants", True)
+    fail = res.reasons.append
+    if loaded.model_sha256 != m.model_sha256:
+        fail(f"model sha256 {loaded.model_sha256} does not match the manifest's {m.model_sha256}: the certificate is for other weights")
+    if loaded.case_sha256 != m.source_sha256:
+        fail(f"case file sha256 {loaded.case_sha256} does not match the manifest's {m.source_sha256}: the certificate is for other dynamics")
+    n, nh, mh, mt = pair.target.n, pair.source.n, pair.source.m, pair.target.m
+    want = {"x": n, "x_hat": nh, "u_hat": mh}
+    for name, d in want.items():
+        if loaded.model_dims[name] != d:
+            fail(f"model input '{name}' has width {loaded.model_dims[name]}, the case needs {d}")
+    for label, spec, sys in (("target", m.target, pair.target), ("source", m.source, pair.source)):
+        for box_name, box, case_box in (
+            ("states", spec.states, sys.states),
+            ("initial", spec.initial, sys.initial),
+            ("inputs", spec.inputs, sys.inputs),
+        ):
+            if box.dim != case_box.dim:
+                fail(f"systems.{label}.{box_name} has dimension {box.dim}, the case's has {case_box.dim}")
+            elif not case_box.contains(box):
+                fail(f"systems.{label}.{box_name} {box} is not inside the case's {case_box} (where its dynamics are declared)")
+        if spec.initial.dim == spec.states.dim and not spec.states.contains(spec.initial):
+            fail(f"systems.{label}.initial is not inside systems.{label}.states")
+        for key in ("x", "u", "h"):
+            declared = getattr(sys.lipschitz, key)
+            given = getattr(spec.lipschitz, key)
+            if given < declared:
+                fail(f"systems.{label}.lipschitz.{key} = {given:g} is below the case's declared {declared:g}")
+    if res.reasons:  # dimensions or boxes wrong: nothing below is meaningful
+        res.passed = False
+        return res
+    if loaded.z.in_dim != n + nh:
+        fail(f"z takes {loaded.z.in_dim} inputs, needs n + nh = {n + nh}")
+    if loaded.k.in_dim != n + nh + mh or loaded.k.out_dim != mt:
+        fail(f"K maps {loaded.k.in_dim} -> {loaded.k.out_dim}, needs {n + nh + mh} -> {mt}")
+    rng_ = clamp_range(loaded.k)
+    if rng_ is None:
+        fail("K does not end in a clamp to U (u in U is not guaranteed)")
+    elif loaded.k.out_dim == mt:
+        lo, hi = rng_
+        U = m.target.inputs
+        if not (np.all(lo >= U.low) and np.all(hi <= U.high)):
+            fail(f"K's final clamp [{lo.tolist()}, {hi.tolist()}] is not inside U = {U}")
+    if m.grid.witness_points is not None:
+        pts = np.asarray(m.grid.witness_points)
+        X0 = m.target.initial
+        if pts.shape[1] != n:
+            fail(f"grid.witnesses.points have {pts.shape[1]} coordinates, the target has {n}")
+        elif not np.all((pts >= X0.low) & (pts <= X0.high)):
+            bad = int(np.nonzero(~np.all((pts >= X0.low) & (pts <= X0.high), axis=1))[0][0])
+            fail(f"grid.witnesses.points[{bad}] = {pts[bad].tolist()} is not in X0")
+    audits = []
+    for label, spec, sys in (("target", m.target, pair.target), ("source", m.source, pair.source)):
+        for a in audit_system(with_spec(sys, spec), samples=audit_samples, seed=0 if label == "target" else 10):
+            audits.append({"system": label, **a.to_json()})
+            if a.refuted:
+                fail(
+                    f"systems.{label}.lipschitz: declared {a.name} = {a.declared:g} is wrong: the ratio at "
+                    f"{a.point_a} and {a.point_b} is {a.observed:.6g}"
+                )
+    res.details = {"audit": audits, "model_sha256": loaded.model_sha256, "case_sha256": loaded.case_sha256}
+    res.passed = not res.reasons
+    return res
+
+
+# --------------------------------------------------------------------------------------------- C2
+
+
+def check_c2(p: Problem, chunk: int) -> CheckResult:
+    """Every Xh0-cell has a witness x0 in X0 related to all of it."""
+    res = CheckResult("C2", "initial: every source initial cell has a related witness", True)
+    centres = p.s0grid.all_centres()
+    W = p.witnesses
+    hw = p.target.output(W, np)
+    best = np.full(len(centres), -np.inf)
+    best_w = np.zeros(len(centres), dtype=np.int64)
+    centre_ok = np.zeros(len(centres), dtype=bool)
+    Lhh = p.source.lipschitz.h
+    wper = max(1, min(len(W), chunk))
+    cper = max(1, chunk // wper)
+    for s in range(0, len(centres), cper):
+        c = centres[s : s + cper]
+        hc = p.source.output(c, np)
+        for w0 in range(0, len(W), wper):
+            Wc = W[w0 : w0 + wper]
+            z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
+            err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
+            mz = z - p.Lz * p.r0 - p.delta  # must be > 0
+            mh = p.eps - p.delta - err - Lhh * p.r0  # must be >= 0
+            score = np.minimum(mz, mh)
+            j = np.argmax(score, axis=1)
+            sc = score[np.arange(len(c)), j]
+            better = sc > best[s : s + cper]
+            best[s : s + cper] = np.where(better, sc, best[s : s + cper])
+            best_w[s : s + cper] = np.where(better, w0 + j, best_w[s : s + cper])
+            centre_ok[s : s + cper] |= np.any((z >= 0) & (err <= p.eps), axis=1)
+    failed = ~(best > 0)
+    # best > 0 needs mz > 0 and mh > 0; mh == 0 exactly also passes the spec, so recheck those
+    eq = failed & (best == 0)
+    if np.any(eq):
+        for i in np.nonzero(eq)[0]:
+            w = W[best_w[i]][None]
+            mz = p.zval(w, centres[i][None])[0] - p.Lz * p.r0 - p.delta
+            failed[i] = not mz > 0
+    viol = failed & ~centre_ok
+    res.counts = {
+        "initial_cells": int(len(centres)),
+        "witnesses": int(len(W)),
+        "pairs": int(len(centres) * len(W)),
+        "failed": int(failed.sum()),
+        "violated": int(viol.sum()),
+        "inconclusive": int((failed & centre_ok).sum()),
+    }
+    res.margins = {"min_best_witness_margin": float(np.min(best)) if len(best) else None}
+    order = np.lexsort((np.arange(len(best)), best))[:WORST]
+    res.worst = {
+        "initial": [
+            {
+                "centre": centres[i].tolist(),
+                "half_width": p.r0,
+                "best_witness": W[best_w[i]].tolist(),
+                "margin": float(best[i]),
+                "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
+            }
+            for i in order
+        ]
+    }
+    if failed.any():
+        res.passed = False
+        res.reasons.append(
+            f"{int(failed.sum())} of {len(centres)} source initial cells have no witness related to the whole cell "
+            f"({int(viol.sum())} violated: no witness relates even the centre)"
+        )
+    return res
+
+
+# --------------------------------------------------------------------------------------------- C3
+
+
+def _empty_stats() -> dict:
+    return {
+        "cells": 0,
+        "out_cells": 0,
+        "active_cells": 0,
+        "pairs": 0,
+        "exempt": 0,
+        **{f"{s}_failed": 0 for s in SUBCHECKS},
+        **{f"{s}_violated": 0 for s in SUBCHECKS},
+    }
+
+
+def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
+    """C3 on the T-cover cells of base indices [start, stop): counts, minimum margins, worst rows."""
+    idx, X, XH = p.tcover.cells(start, stop)
+    st = _empty_stats()
+    st["cells"] = len(X)
+    mins = {s: np.inf for s in SUBCHECKS}
+    worst: dict[str, list] = {s: [] for s in SUBCHECKS}
+    if len(X) == 0:
+        return {"stats": st, "mins": mins, "worst": worst}
+    r = p.tcover.r
+    t, s = p.target, p.source
+    zc = p.zval(X, XH)
+    out = zc + p.Lz * r < -p.delta
+    st["out_cells"] = int(out.sum())
+    act = np.nonzero(~out)[0]
+    st["active_cells"] = len(act)
+    J = len(p.ucentres)
+    kappa = p.LK * max(r, p.rho)
+    rho = t.lipschitz.x * r + t.lipschitz.u * kappa
+    rhoh = s.lipschitz.x * r + s.lipschitz.u * p.rho
+    big = max(rho, rhoh)
+    Xl, Xh_ = t.states.low, t.states.high
+    Sl, Sh = s.states.low, s.states.high
+    per = max(1, chunk // J)
+    for a0 in range(0, len(act), per):
+        rows = act[a0 : a0 + per]
+        ci = np.repeat(rows, J)
+        uj = np.tile(np.arange(J), len(rows))
+        x, xh, uh = X[ci], XH[ci], p.ucentres[uj]
+        k = p.k.forward(np.concatenate([x, xh, uh], axis=1))
+        y = t.step(x, k, np)
+        yh = s.step(xh, uh, np)
+        exempt = np.any((yh + rhoh + p.delta < Sl) | (yh - rhoh - p.delta > Sh), axis=1)
+        live = ~exempt
+        st["pairs"] += len(ci)
+        st["exempt"] += int(exempt.sum())
+        if not live.any():
+            continue
+        ci, uj, x, xh, y, yh = ci[live], uj[live], x[live], xh[live], y[live], yh[live]
+        room = np.minimum(y - Xl, Xh_ - y)
+        mb = np.min(room, axis=1) - rho - p.delta
+        err = np.max(np.abs(t.output(y, np) - s.output(yh, np)), axis=1)
+        mc = p.eps - p.delta - err - t.lipschitz.h * rho - s.lipschitz.h * rhoh
+        zy = p.zval(y, yh)
+        md = zy - p.Lz * big - p.delta
+        # A genuine counterexample: the centre pair is in R, its source successor stays in Xh and
+        # the radius-free check fails there.
+        cerr = np.max(np.abs(t.output(x, np) - s.output(xh, np)), axis=1)
+        genuine = (zc[ci] >= 0) & (cerr <= p.eps) & np.all((yh >= Sl) & (yh <= Sh), axis=1)
+        checks = {
+            "b_domain": (mb, mb < 0, genuine & (np.min(room, axis=1) < 0)),
+            "c_output": (mc, mc < 0, genuine & (err > p.eps)),
+            "d_relation": (md, ~(md > 0), genuine & (zy < 0)),
+        }
+        for name, (margin, failed, viol) in checks.items():
+            st[f"{name}_failed"] += int(failed.sum())
+            st[f"{name}_violated"] += int((failed & viol).sum())
+            mins[name] = min(mins[name], float(np.min(margin)))
+            order = _worst_order(margin, idx[ci], uj)[:WORST]
+            worst[name].extend(
+                {
+                    "key": (float(margin[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
+                    "x": x[i].tolist(),
+                    "x_hat": xh[i].tolist(),
+                    "u_hat": p.ucentres[uj[i]].tolist(),
+                    "half_width": r,
+                    "input_half_width": p.rho,
+                    "margin": float(margin[i]),
+                    "status": "violated" if (failed[i] and viol[i]) else ("inconclusive" if failed[i] else "pass"),
+                }
+                for i in order
+            )
+        for name in SUBCHECKS:
+            worst[name] = merge_worst(worst[name])
+    return {"stats": st, "mins": mins, "worst": worst}
+
+
+def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np.ndarray:
+    keys = [uj] + [cell_idx[:, d] for d in range(cell_idx.shape[1] - 1, -1, -1)] + [margin]
+    return np.lexsort(keys)
+
+
+def merge_worst(rows: list) -> list:
+    """The WORST rows with the smallest (margin, cell index, input index): deterministic."""
+    return sorted(rows, key=lambda r: r["key"])[:WORST]
+
+
+def merge_blocks(results: list[dict]) -> dict:
+    st = _empty_stats()
+    mins = {s: np.inf for s in SUBCHECKS}
+    worst: dict[str, list] = {s: [] for s in SUBCHECKS}
+    for res in results:
+        for key, v in res["stats"].items():
+            st[key] += v
+        for name in SUBCHECKS:
+            mins[name] = min(mins[name], res["mins"][name])
+            worst[name] = merge_worst(worst[name] + res["worst"][name])
+    return {"stats": st, "mins": mins, "worst": worst}
+
+
+def c3_result(merged: dict) -> CheckResult:
+    st, mins, worst = merged["stats"], merged["mins"], merged["worst"]
+    res = CheckResult("C3", "step: every related pair and every source input keeps the relation", True)
+    res.counts = dict(st)
+    for name in SUBCHECKS:
+        res.counts[f"{name}_inconclusive"] = st[f"{name}_failed"] - st[f"{name}_violated"]
+    res.margins = {name: (None if not np.isfinite(v) else v) for name, v in mins.items()}
+    res.worst = {name: [{k: v for k, v in row.items() if k != "key"} for row in rows] for name, rows in worst.items()}
+    labels = {
+        "b_domain": "(b) target successor box leaves X",
+        "c_output": "(c) successor outputs not epsilon-close with margin",
+        "d_relation": "(d) successor not in the relation with margin (z too small)",
+    }
+    for name in SUBCHECKS:
+        nf = st[f"{name}_failed"]
+        if nf:
+            res.passed = False
+            res.reasons.append(
+                f"{labels[name]}: {nf} (cell, input) pairs fail ({st[f'{name}_violated']} violated, "
+                f"{nf - st[f'{name}_violated']} inconclusive); worst margin {mins[name]:.6g}"
+            )
+    return res
+
+
+__all__ = ["CheckResult", "Problem", "check_c0", "check_c1", "check_c2", "step_block", "merge_blocks", "c3_result", "dataclasses"]

@@ -1,0 +1,120 @@
+"""``nsr-certify MODEL MANIFEST``: check a certificate from its files alone and answer PASS or FAIL.
+
+Exit codes: 0 certified, 1 not certified, 2 usage (or refused as too expensive), 3 bad input,
+4 internal error. Diagnostics and progress go to stderr; the JSON report to --json (``-`` for stdout).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import warnings
+
+import click
+from rich.console import Console
+
+from formats.errors import FormatError
+
+EXIT_PASS, EXIT_FAIL, EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
+
+
+class Progress:
+    """A rich progress bar on a terminal, a plain line every ~10% otherwise."""
+
+    def __init__(self, console: Console, enabled: bool) -> None:
+        self.console, self.enabled = console, enabled
+        self.bar = None
+        self.cells = 0
+        self.t0 = time.perf_counter()
+        self.last = -1
+
+    def __call__(self, done: int, total: int, cells: int) -> None:
+        if not self.enabled:
+            return
+        self.cells += cells
+        rate = self.cells / max(time.perf_counter() - self.t0, 1e-9)
+        if self.console.is_terminal:
+            from rich.progress import BarColumn, Progress as RP, TextColumn, TimeRemainingColumn
+
+            if self.bar is None:
+                self.bar = RP(TextColumn("C3 step"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"),
+                              TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=self.console, transient=True)
+                self.bar.start()
+                self.task = self.bar.add_task("C3", total=total, rate="")
+            self.bar.update(self.task, completed=done, rate=f"{rate:,.0f} cells/s")
+            if done >= total:
+                self.bar.stop()
+        else:
+            tenth = int(10 * done / total)
+            if tenth != self.last:
+                self.last = tenth
+                self.console.print(f"C3 step: {done}/{total} blocks, {self.cells:,} cells, {rate:,.0f} cells/s")
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("model", type=click.Path(dir_okay=False))
+@click.argument("manifest", type=click.Path(dir_okay=False))
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True), help="Write the full JSON report here ('-' for stdout).")
+@click.option("--junit", "junit_path", type=click.Path(dir_okay=False), help="Write a JUnit XML file (one test case per check).")
+@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="Worker processes (0: all cores).")
+@click.option("--chunk-size", type=click.IntRange(min=1), default=16384, show_default=True, help="Cells per block (memory bound).")
+@click.option("--max-pairs", type=click.IntRange(min=1), default=300_000_000, show_default=True, help="Refuse grids with more (cell, input) pairs.")
+@click.option("--force", is_flag=True, help="Run even above --max-pairs.")
+@click.option("--all-checks", is_flag=True, help="Run C2 and C3 even when an earlier grid check fails.")
+@click.option("--quiet", "-q", is_flag=True, help="Only the verdict line on stderr.")
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+@click.version_option(package_name="nsr")
+def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet, debug):
+    """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1."""
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        code = _run(console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet)
+    except FormatError as exc:
+        console.print(f"nsr-certify: bad input: {exc}", markup=False)
+        code = EXIT_INPUT
+    except Exception as exc:  # noqa: BLE001 - one line, then a distinct exit code
+        if debug:
+            console.print_exception()
+        console.print(f"nsr-certify: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
+        code = EXIT_INTERNAL
+    sys.exit(code)
+
+
+def _run(console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet) -> int:
+    from certifier.engine import Options, TooExpensive, run
+    from certifier.load import load
+    from certifier.report import build_report, summary_lines, write_junit
+    from formats.manifest import write_json_atomic
+
+    say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        loaded = load(model, manifest)
+    for w in caught:
+        console.print(f"nsr-certify: warning: {w.message}", markup=False)
+    say(f"case {loaded.manifest.case} ({loaded.manifest.constants}), epsilon {loaded.manifest.epsilon:g}, delta {loaded.manifest.delta:g}")
+    opts = Options(workers=workers, chunk_size=chunk_size, max_pairs=max_pairs, force=force, fail_fast=not all_checks)
+    try:
+        outcome = run(loaded, opts, say=say, progress=Progress(console, not quiet))
+    except TooExpensive as exc:
+        console.print(f"nsr-certify: refused: {exc}", markup=False)
+        return EXIT_USAGE
+    report = build_report(loaded, outcome, {"workers": workers, "chunk_size": chunk_size})
+    if json_path == "-":
+        click.echo(json.dumps(report, indent=2))
+    elif json_path:
+        write_json_atomic(json_path, report)
+    if junit_path:
+        write_junit(junit_path, report)
+    lines = summary_lines(report)
+    for line in lines if not quiet else lines[-1:]:
+        style = None
+        if line.startswith("verdict"):
+            style = "bold green" if report["verdict"] == "PASS" else "bold red"
+        console.print(line, style=style, markup=False)
+    return EXIT_PASS if outcome.passed else EXIT_FAIL
+
+
+if __name__ == "__main__":
+    main()

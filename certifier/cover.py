@@ -1,0 +1,129 @@
+"""The covers of the spec, streamed in blocks and never materialised whole.
+
+A grid over a box shrinks the requested step per dimension so the cells tile the box exactly
+(``counts = ceil(width / step)``); cell centres lie inside the box, the half-width r of a cell is the
+largest per-dimension half-width (the spec's scalar r).
+
+The T-cover keeps the cells of the X x Xh grid that may meet T = {||h(x) - hh(xh)|| <= eps}:
+``||h(x_i) - hh(xh_i)|| <= eps + (L_h + L_hh) r``. When both outputs are coordinate projections, only
+a window of target output coordinates around the source's is enumerated (``mode = "projection"``);
+otherwise the full product grid is filtered block by block (``mode = "filter"``). The kept cells are
+the same either way (a test checks it); only the work differs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cases.system import Box, System
+
+
+@dataclass(frozen=True)
+class AxisGrid:
+    """A grid of cells tiling a box: ``counts`` cells per dimension of width ``steps``."""
+
+    low: np.ndarray
+    steps: np.ndarray
+    counts: np.ndarray
+
+    @staticmethod
+    def over(box: Box, step: float) -> "AxisGrid":
+        width = box.width
+        counts = np.maximum(1, np.ceil(width / step - 1e-9)).astype(np.int64)
+        return AxisGrid(box.low.copy(), width / counts, counts)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.counts))
+
+    @property
+    def radius(self) -> float:
+        return float(np.max(self.steps) / 2.0)
+
+    def centres(self, idx: np.ndarray) -> np.ndarray:
+        return self.low + (idx + 0.5) * self.steps
+
+    def all_centres(self) -> np.ndarray:
+        idx = np.stack(np.unravel_index(np.arange(self.size), tuple(self.counts)), axis=-1)
+        return self.centres(idx)
+
+    def to_json(self) -> dict:
+        return {"counts": self.counts.tolist(), "steps": self.steps.tolist(), "half_width": self.radius}
+
+
+class TCover:
+    """Blocks of T-cover cells: ``cells(block)`` gives (multi-indices, target centres, source centres)."""
+
+    def __init__(self, target: System, source: System, state_step: float, epsilon: float) -> None:
+        self.target, self.source = target, source
+        self.n, self.nh = target.n, source.n
+        self.grid = AxisGrid.over(Box(np.r_[target.states.low, source.states.low], np.r_[target.states.high, source.states.high]), state_step)
+        self.r = self.grid.radius
+        self.window = epsilon + (target.lipschitz.h + source.lipschitz.h) * self.r
+        ct, cs = target.output_coords, source.output_coords
+        self.mode = "projection" if ct is not None and cs is not None else "filter"
+        if self.mode == "projection":
+            self.out_t = list(ct)  # target dims enumerated in a window
+            self.out_s = [self.n + c for c in cs]  # the source dims they follow
+            self.free = [d for d in range(self.n + self.nh) if d not in self.out_t]
+            self.widths = [int(math.floor(2 * self.window / self.grid.steps[d])) + 3 for d in self.out_t]
+        else:
+            self.out_t, self.out_s, self.widths = [], [], []
+            self.free = list(range(self.n + self.nh))
+        self.base_counts = tuple(int(self.grid.counts[d]) for d in self.free)
+        self.base_size = int(np.prod(self.base_counts)) if self.base_counts else 1
+        self.per_base = int(np.prod(self.widths)) if self.widths else 1
+
+    @property
+    def candidates(self) -> int:
+        """Cells enumerated before the exact filter (an upper bound on the cover's size)."""
+        return self.base_size * self.per_base
+
+    def blocks(self, chunk: int) -> list[tuple[int, int]]:
+        per = max(1, chunk // self.per_base)
+        return [(s, min(s + per, self.base_size)) for s in range(0, self.base_size, per)]
+
+    def cells(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        base = np.stack(np.unravel_index(np.arange(start, stop, dtype=np.int64), self.base_counts), axis=-1)
+        m = base.shape[0]
+        idx = np.zeros((m, self.n + self.nh), dtype=np.int64)
+        idx[:, self.free] = base
+        if self.mode == "projection":
+            offsets = np.stack(np.meshgrid(*[np.arange(w) for w in self.widths], indexing="ij"), -1).reshape(-1, len(self.widths))
+            idx = np.repeat(idx, offsets.shape[0], axis=0)
+            for k, (dt, ds) in enumerate(zip(self.out_t, self.out_s)):
+                src_c = self.grid.low[ds] + (idx[:, ds] + 0.5) * self.grid.steps[ds]
+                first = np.floor((src_c - self.window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(np.int64) - 1
+                idx[:, dt] = first + np.tile(offsets[:, k], m)
+            ok = np.all((idx[:, self.out_t] >= 0) & (idx[:, self.out_t] < self.grid.counts[self.out_t]), axis=1)
+            idx = idx[ok]
+        c = self.grid.centres(idx)
+        x, xh = c[:, : self.n], c[:, self.n :]
+        keep = self.keep(x, xh)
+        return idx[keep], x[keep], xh[keep]
+
+    def keep(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
+        d = np.max(np.abs(self.target.output(x, np) - self.source.output(xh, np)), axis=1)
+        return d <= self.window
+
+    def to_json(self) -> dict:
+        return {
+            "mode": self.mode,
+            "grid": self.grid.to_json(),
+            "half_width": self.r,
+            "keep_window": self.window,
+            "candidates": self.candidates,
+        }
+
+
+def witnesses(initial: Box, step: float | None, points) -> np.ndarray:
+    """The witness set: explicit points, or the centres of a grid over X0 (or both)."""
+    parts = []
+    if points is not None:
+        parts.append(np.asarray(points, dtype=np.float64))
+    if step is not None:
+        parts.append(AxisGrid.over(initial, step).all_centres())
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]

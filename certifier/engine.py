@@ -1,0 +1,205 @@
+"""Running the checks: fail-fast order C0, C1, C2, C3, the grid checks streamed in blocks over workers.
+
+The verdict, every count and every margin are identical for any chunk size and worker count: blocks
+are fixed slices of the cover's enumeration, each row's arithmetic does not depend on its batch
+(formats.network evaluates in fixed-size blocks), and results merge with order-free operations
+(sums, minima, and worst rows sorted by (margin, cell index, input index)).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Callable
+
+import multiprocessing as mp
+
+from certifier.bounds import Bounds
+from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, merge_blocks, step_block
+from certifier.cover import AxisGrid, TCover
+from certifier.load import Loaded, with_spec
+
+DEFAULT_MAX_PAIRS = 300_000_000
+
+
+@dataclass
+class Options:
+    workers: int = 0  # 0: all cores
+    chunk_size: int = 16384
+    max_pairs: int = DEFAULT_MAX_PAIRS
+    force: bool = False
+    fail_fast: bool = True
+    audit_samples: int = 4000
+
+
+class TooExpensive(Exception):
+    """The (cell, input) pair count is above --max-pairs."""
+
+
+@dataclass
+class Outcome:
+    checks: list[CheckResult]
+    zb: Bounds
+    kb: Bounds
+    cost: dict
+    covers: dict
+    elapsed: float
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for c in self.checks)
+
+
+def _steps(loaded: Loaded) -> dict:
+    m = loaded.manifest
+    tgrid = AxisGrid.over(_joint(m.target.states, m.source.states), m.grid.state_step)
+    ugrid = AxisGrid.over(m.source.inputs, m.grid.input_step)
+    return {"r": tgrid.radius, "rho": ugrid.radius}
+
+
+def _joint(a, b):
+    import numpy as np
+
+    from cases.system import Box
+
+    return Box(np.r_[a.low, b.low], np.r_[a.high, b.high])
+
+
+# Worker processes rebuild the problem from the same bytes the parent read.
+_WORKER: dict = {}
+
+
+def _worker_init(model_bytes: bytes, manifest_obj: dict, manifest_name: str, zb_used: float, kb_used: float) -> None:
+    import cases
+    from formats.manifest import parse_manifest
+    from formats.model import parse_model
+
+    m = parse_manifest(manifest_obj, manifest_name)
+    z, k, _dims, _meta = parse_model(model_bytes)
+    pair = cases.load(m.case, m.constants or None)
+    _WORKER["p"] = _problem(m, pair, z, k, zb_used, kb_used)
+
+
+def _problem(m, pair, z, k, Lz, LK) -> Problem:
+    from certifier.cover import witnesses
+
+    target = with_spec(pair.target, m.target)
+    source = with_spec(pair.source, m.source)
+    ugrid = AxisGrid.over(source.inputs, m.grid.input_step)
+    s0grid = AxisGrid.over(source.initial, m.grid.initial_step)
+    return Problem(
+        target=target, source=source, z=z, k=k, Lz=Lz, LK=LK, eps=m.epsilon, delta=m.delta,
+        tcover=TCover(target, source, m.grid.state_step, m.epsilon), ugrid=ugrid,
+        ucentres=ugrid.all_centres(), rho=ugrid.radius, s0grid=s0grid, r0=s0grid.radius,
+        witnesses=witnesses(target.initial, m.grid.witness_step, m.grid.witness_points),
+    )
+
+
+def _worker_block(args: tuple[int, int, int]) -> dict:
+    start, stop, chunk = args
+    return step_block(_WORKER["p"], start, stop, chunk)
+
+
+def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> tuple[Problem, dict]:
+    m = loaded.manifest
+    p = _problem(m, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
+    cost = {
+        "t_cover_candidates": p.tcover.candidates,
+        "input_cells": len(p.ucentres),
+        "pairs_upper_bound": p.tcover.candidates * len(p.ucentres),
+        "initial_cells": p.s0grid.size,
+        "witnesses": len(p.witnesses),
+    }
+    return p, cost
+
+
+def run(
+    loaded: Loaded,
+    opts: Options,
+    say: Callable[[str], None] = lambda s: None,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> Outcome:
+    """Run the checks; ``say`` receives diagnostics, ``progress(done_blocks, total, cells)``."""
+    t0 = time.perf_counter()
+    checks: list[CheckResult] = []
+    c0, zb, kb = check_c0(loaded, _steps(loaded))
+    checks.append(c0)
+    names = [("C1", "inputs"), ("C2", "initial"), ("C3", "step")]
+
+    def stop_here() -> Outcome:
+        for name, title in names[len(checks) - 1 :]:
+            checks.append(CheckResult(name, title, None, ["not run: an earlier check failed"]))
+        return Outcome(checks, zb, kb, cost, covers, time.perf_counter() - t0)
+
+    cost: dict = {}
+    covers: dict = {}
+    if not c0.passed and opts.fail_fast:
+        return stop_here()
+    c1 = check_c1(loaded, opts.audit_samples)
+    checks.append(c1)
+    if not c1.passed:  # nothing below is meaningful with wrong inputs
+        return stop_here()
+    p, cost = plan(loaded, zb, kb)
+    covers = {
+        "t_cover": p.tcover.to_json(),
+        "input_cover": {**p.ugrid.to_json(), "cells": len(p.ucentres)},
+        "initial_cover": {**p.s0grid.to_json(), "cells": p.s0grid.size},
+        "witnesses": len(p.witnesses),
+    }
+    say(
+        f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
+        f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "
+        f"{cost['witnesses']:,} witnesses"
+    )
+    if cost["pairs_upper_bound"] > opts.max_pairs and not opts.force:
+        raise TooExpensive(
+            f"{cost['pairs_upper_bound']:,} (cell, input) pairs is above --max-pairs {opts.max_pairs:,}; "
+            "use a coarser grid, raise --max-pairs, or pass --force"
+        )
+    c2 = check_c2(p, opts.chunk_size)
+    checks.append(c2)
+    if not c2.passed and opts.fail_fast:
+        return stop_here()
+    blocks = p.tcover.blocks(opts.chunk_size)
+    # Calibrate on the first block, then say how long the rest will take.
+    tc = time.perf_counter()
+    first = step_block(p, *blocks[0], opts.chunk_size)
+    dt = max(time.perf_counter() - tc, 1e-6)
+    workers = opts.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, len(blocks) - 1)) if len(blocks) > 1 else 1
+    if dt * (len(blocks) - 1) < 3.0:  # starting worker processes would cost more than it saves
+        workers = 1
+    est = dt * (len(blocks) - 1) / workers
+    cost["estimated_seconds"] = round(est, 1)
+    say(f"estimated time: {est:.0f} s on {workers} worker(s) ({len(blocks):,} blocks)")
+    results = [first]
+    if progress:
+        progress(1, len(blocks), first["stats"]["cells"])
+    rest = [(a, b, opts.chunk_size) for a, b in blocks[1:]]
+    if workers == 1 or not rest:
+        for i, args in enumerate(rest):
+            results.append(step_block(p, *args))
+            if progress:
+                progress(i + 2, len(blocks), results[-1]["stats"]["cells"])
+    else:
+        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        os.environ.update({k: "1" for k in saved})
+        try:
+            ctx = mp.get_context("spawn")
+            init = (loaded.model_bytes, json.loads(loaded.manifest_text), loaded.manifest_path.name, zb.used, kb.used)
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init) as ex:
+                for i, res in enumerate(ex.map(_worker_block, rest, chunksize=max(1, len(rest) // (workers * 32)))):
+                    results.append(res)
+                    if progress:
+                        progress(i + 2, len(blocks), res["stats"]["cells"])
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+    checks.append(c3_result(merge_blocks(results)))
+    return Outcome(checks, zb, kb, cost, covers, time.perf_counter() - t0)

@@ -1,0 +1,171 @@
+"""The certification report: one JSON document, a JUnit XML file, and a human summary."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import platform
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+from certifier.engine import Outcome
+from certifier.load import Loaded
+from formats.versions import REPORT_FORMAT, REPORT_VERSION
+
+CLAIM = (
+    "For every source initial state in Xh0 there is a target initial state x0 in X0 related to it; "
+    "related states have outputs at most epsilon = {eps:g} apart; and for every related pair and every "
+    "source input uh in Uh whose source successor stays in Xh, the interface gives u = K(x, xh, uh) in U "
+    "and the successors are related again. Hence, for any controller of the source and any source run "
+    "that stays in Xh, the target started at the witness x0 and driven by u(t) = K(x(t), xh(t), uh(t)) "
+    "keeps ||h(x(t)) - hh(xh(t))|| <= {eps:g} at every step (infinity norm), while the source stays in Xh."
+)
+
+
+def _clean(v):
+    """JSON-safe: no NaN or infinities (written as null), tuples as lists."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    return v
+
+
+def paper_conditions(loaded: Loaded, outcome: Outcome) -> dict:
+    """The paper's validity inequalities n_lip1, n_lip1.5, n_lip2 (they never decide the verdict)."""
+    m = loaded.manifest
+    eta, gamma = m.training.get("eta"), m.training.get("gamma")
+    t, s = m.target.lipschitz, m.source.lipschitz
+    from certifier.engine import _steps
+
+    st = _steps(loaded)
+    e, eh = 2 * st["r"], 2 * st["rho"]
+    LV, LK = outcome.zb.used / 4.0, outcome.kb.used
+    lip1 = t.h * (t.x * e / 2 + t.u * LK * max(e / 2, eh / 2)) + s.h * (s.x * e / 2 + s.u * eh / 2)
+    lip15 = LV * (max(t.x, s.x) * e / 2 + max(t.u * LK * e / 2, s.u * eh / 2))
+    lip2 = LV * e / 2
+    out = {
+        "note": "the paper's conditions, with the manifest's eta and gamma and the recomputed bounds; "
+        "labelled as the paper's, they do not decide the verdict (see the spec)",
+        "e": e,
+        "e_hat": eh,
+        "L_V": LV,
+        "L_K": LK,
+        "eta": eta,
+        "gamma": gamma,
+        "n_lip1": {"lhs": lip1, "rhs": gamma, "holds": None if gamma is None else lip1 <= gamma},
+        "n_lip1.5": {"lhs": lip15, "rhs": None if eta is None else 2 * eta, "holds": None if eta is None else lip15 <= 2 * eta},
+        "n_lip2": {"lhs": lip2, "rhs": eta, "holds": None if eta is None else lip2 <= eta},
+    }
+    return out
+
+
+def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
+    import numpy
+    import onnx
+    import onnxruntime
+
+    from formats import __version__
+
+    m = loaded.manifest
+    verdict = "PASS" if outcome.passed else "FAIL"
+    return _clean(
+        {
+            "format": REPORT_FORMAT,
+            "format_version": REPORT_VERSION,
+            "meta": {
+                "tool": "nsr-certify",
+                "version": __version__,
+                "timestamp": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "elapsed_seconds": round(outcome.elapsed, 3),
+                "libraries": {
+                    "python": platform.python_version(),
+                    "numpy": numpy.__version__,
+                    "onnx": onnx.__version__,
+                    "onnxruntime": onnxruntime.__version__,
+                },
+                **meta_extra,
+            },
+            "inputs": {
+                "model": {"file": str(loaded.model_path), "sha256": loaded.model_sha256},
+                "manifest": {"file": str(loaded.manifest_path), "sha256": loaded.manifest_sha256},
+                "case": {"ref": m.case, "constants": m.constants, "sha256": loaded.case_sha256},
+                "onnxruntime_max_difference": loaded.crosscheck_max_diff,
+            },
+            "settings": {"epsilon": m.epsilon, "delta": m.delta, "grid": m.grid.to_json()},
+            "bounds": {
+                "L_z": outcome.zb.to_json(),
+                "L_K": outcome.kb.to_json(),
+                "L_V": outcome.zb.used / 4.0,
+                "claimed": m.claims,
+            },
+            "cost": {k: v for k, v in outcome.cost.items() if k != "estimated_seconds"},
+            "covers": outcome.covers,
+            "checks": [c.to_json() for c in outcome.checks],
+            "paper_conditions": paper_conditions(loaded, outcome),
+            "verdict": verdict,
+            "claim": CLAIM.format(eps=m.epsilon) if outcome.passed else None,
+            "claim_not_proven": None if outcome.passed else CLAIM.format(eps=m.epsilon),
+        }
+    )
+
+
+def write_junit(path: str | Path, report: dict) -> None:
+    """One JUnit test case per check; a failing check is a <failure> with its reasons."""
+    checks = report["checks"]
+    suite = ET.Element(
+        "testsuite",
+        name="nsr-certify",
+        tests=str(len(checks)),
+        failures=str(sum(c["status"] == "fail" for c in checks)),
+        skipped=str(sum(c["status"] == "not run" for c in checks)),
+        time=str(report["meta"].get("elapsed_seconds", 0)),
+    )
+    for c in checks:
+        case = ET.SubElement(suite, "testcase", classname="nsr.certificate", name=f"{c['name']} {c['title']}")
+        if c["status"] == "fail":
+            fail = ET.SubElement(case, "failure", message="; ".join(c["reasons"])[:2000])
+            fail.text = "\n".join(c["reasons"])
+        elif c["status"] == "not run":
+            ET.SubElement(case, "skipped", message="not run: an earlier check failed")
+    root = ET.Element("testsuites")
+    root.append(suite)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
+    tmp.replace(path)
+
+
+def summary_lines(report: dict) -> list[str]:
+    """A short human summary (printed by the CLI on stderr)."""
+    lines = []
+    b = report["bounds"]
+    lines.append(
+        f"bounds: L_z = {b['L_z']['used']:.6g} ({b['L_z']['which']}), L_K = {b['L_K']['used']:.6g} ({b['L_K']['which']}), "
+        f"L_V = L_z/4 = {b['L_V']:.6g}; claimed {b['claimed'] or '-'}"
+    )
+    for c in report["checks"]:
+        mark = {"pass": "PASS", "fail": "FAIL", "not run": "----"}[c["status"]]
+        counts = ", ".join(f"{k}={v:,}" for k, v in c["counts"].items() if isinstance(v, int) and v) if c["counts"] else ""
+        lines.append(f"{mark} {c['name']} {c['title']}" + (f"  [{counts}]" if counts else ""))
+        for r in c["reasons"]:
+            lines.append(f"     - {r}")
+        if c["status"] == "fail":
+            for sub, rows in c["worst"].items():
+                for row in rows[:3]:
+                    if row.get("status") in ("violated", "inconclusive"):
+                        where = {k: row[k] for k in ("x", "x_hat", "u_hat", "centre", "best_witness") if k in row}
+                        lines.append(f"       worst {sub}: {row['status']} margin {row['margin']:.4g} at {where}")
+    pc = report["paper_conditions"]
+    def fmt(key):
+        c = pc[key]
+        holds = "?" if c["holds"] is None else ("holds" if c["holds"] else "fails")
+        rhs = "-" if c["rhs"] is None else f"{c['rhs']:.4g}"
+        return f"{key}: {c['lhs']:.4g} <= {rhs} {holds}"
+    lines.append("paper's conditions (informative only): " + "; ".join(fmt(k) for k in ("n_lip1", "n_lip1.5", "n_lip2")))
+    lines.append(f"verdict: {report['verdict']}")
+    if report["claim"]:
+        lines.append("proven: " + report["claim"])
+    return lines

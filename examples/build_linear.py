@@ -1,0 +1,36 @@
+"""Build examples/linear: the hand-written certificate of the linear pair (no torch, no training).
+
+    python examples/build_linear.py [OUT_DIR]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cases
+from cases.linear import reference_networks
+from formats.certificate import write_certificate
+from formats.manifest import Grid
+
+
+def build(out_dir: str | Path, **bugs) -> tuple[Path, Path]:
+    pair = cases.load("linear")
+    z, k = reference_networks(**bugs)
+    d = pair.defaults
+    return write_certificate(
+        out_dir,
+        pair,
+        z,
+        k,
+        epsilon=d["epsilon"],
+        grid=Grid(d["state_step"], d["input_step"], d["initial_step"], witness_step=d["initial_step"]),
+        training={"eta": d["eta"], "gamma": d["gamma"], "seed": None, "iterations": 0, "method": "hand-written"},
+        claims={"L_z": 2.0, "L_V": 0.5, "L_K": 12.25},
+    )
+
+
+if __name__ == "__main__":
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).parent / "linear"
+    for path in build(out):
+        print(path)

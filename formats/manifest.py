@@ -1,0 +1,271 @@
+"""``manifest.json``: what a certificate claims and how it was discretised.
+
+Read with validation: every error names the file and the field by path, e.g.
+``manifest.json: grid.state_step must be > 0, got -0.1``. See docs/formats.md for the schema.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cases.system import Box, Lipschitz
+from formats.errors import FormatError
+from formats.versions import MANIFEST_FORMAT, MANIFEST_VERSION, check_version
+
+
+@dataclass(frozen=True)
+class SystemSpec:
+    """The boxes and declared constants of one system, as the certificate uses them."""
+
+    states: Box
+    initial: Box
+    inputs: Box
+    lipschitz: Lipschitz
+
+    def to_json(self) -> dict:
+        return {
+            "states": self.states.to_json(),
+            "initial": self.initial.to_json(),
+            "inputs": self.inputs.to_json(),
+            "lipschitz": self.lipschitz.to_json(),
+        }
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The discretisation: cover steps and the witness set (a grid step over X0, or points)."""
+
+    state_step: float
+    input_step: float
+    initial_step: float
+    witness_step: float | None = None
+    witness_points: tuple[tuple[float, ...], ...] | None = None
+
+    def to_json(self) -> dict:
+        w: dict[str, Any] = {}
+        if self.witness_step is not None:
+            w["step"] = self.witness_step
+        if self.witness_points is not None:
+            w["points"] = [list(p) for p in self.witness_points]
+        return {
+            "state_step": self.state_step,
+            "input_step": self.input_step,
+            "initial_step": self.initial_step,
+            "witnesses": w,
+        }
+
+
+@dataclass(frozen=True)
+class Manifest:
+    case: str
+    constants: str
+    source_sha256: str
+    target: SystemSpec
+    source: SystemSpec
+    epsilon: float
+    delta: float
+    grid: Grid
+    model_sha256: str
+    model_file: str = "model.onnx"
+    training: dict = field(default_factory=dict)
+    claims: dict = field(default_factory=dict)
+    provenance: dict = field(default_factory=dict)
+    format_version: str = MANIFEST_VERSION
+
+    def to_json(self) -> dict:
+        return {
+            "format": MANIFEST_FORMAT,
+            "format_version": self.format_version,
+            "pair": {"case": self.case, "constants": self.constants, "source_sha256": self.source_sha256},
+            "systems": {"target": self.target.to_json(), "source": self.source.to_json()},
+            "epsilon": self.epsilon,
+            "delta": self.delta,
+            "grid": self.grid.to_json(),
+            "model": {"file": self.model_file, "sha256": self.model_sha256},
+            "training": self.training,
+            "claims": self.claims,
+            "provenance": self.provenance,
+        }
+
+
+class _Fields:
+    """Typed access to a JSON object with errors that name the field path."""
+
+    def __init__(self, file: str, obj: Any, path: str = "") -> None:
+        self.file, self.obj, self.path = file, obj, path
+        if not isinstance(obj, dict):
+            raise FormatError(file, path or "(top level)", f"must be an object, got {type(obj).__name__}")
+
+    def _p(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def has(self, key: str) -> bool:
+        return key in self.obj
+
+    def raw(self, key: str, optional: bool = False) -> Any:
+        if key not in self.obj:
+            if optional:
+                return None
+            raise FormatError(self.file, self._p(key), "is missing")
+        return self.obj[key]
+
+    def sub(self, key: str, optional: bool = False) -> "_Fields | None":
+        v = self.raw(key, optional)
+        return None if v is None else _Fields(self.file, v, self._p(key))
+
+    def string(self, key: str, optional: bool = False) -> str | None:
+        v = self.raw(key, optional)
+        if v is None and optional:
+            return None
+        if not isinstance(v, str):
+            raise FormatError(self.file, self._p(key), f"must be a string, got {json.dumps(v)}")
+        return v
+
+    def number(self, key: str, *, positive: bool = False, nonneg: bool = False, optional: bool = False):
+        v = self.raw(key, optional)
+        if v is None and optional:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise FormatError(self.file, self._p(key), f"must be a finite number, got {json.dumps(v)}")
+        if positive and not v > 0:
+            raise FormatError(self.file, self._p(key), f"must be > 0, got {v}")
+        if nonneg and not v >= 0:
+            raise FormatError(self.file, self._p(key), f"must be >= 0, got {v}")
+        return float(v)
+
+    def vector(self, key: str) -> np.ndarray:
+        v = self.raw(key)
+        if (
+            not isinstance(v, list)
+            or not v
+            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in v)
+        ):
+            raise FormatError(self.file, self._p(key), f"must be a non-empty list of finite numbers, got {json.dumps(v)}")
+        return np.asarray(v, dtype=np.float64)
+
+    def box(self, key: str) -> Box:
+        b = self.sub(key)
+        assert b is not None
+        lo, hi = b.vector("low"), b.vector("high")
+        if lo.shape != hi.shape:
+            raise FormatError(self.file, b._p("high"), f"has {hi.size} entries but low has {lo.size}")
+        bad = np.nonzero(lo > hi)[0]
+        if bad.size:
+            i = int(bad[0])
+            raise FormatError(self.file, b._p("low"), f"[{i}] = {lo[i]} is above high[{i}] = {hi[i]}")
+        return Box(lo, hi)
+
+
+def _system(f: _Fields) -> SystemSpec:
+    lip = f.sub("lipschitz")
+    assert lip is not None
+    spec = SystemSpec(
+        states=f.box("states"),
+        initial=f.box("initial"),
+        inputs=f.box("inputs"),
+        lipschitz=Lipschitz(lip.number("x", nonneg=True), lip.number("u", nonneg=True), lip.number("h", nonneg=True)),
+    )
+    if spec.initial.dim != spec.states.dim:
+        raise FormatError(f.file, f"{f.path}.initial", f"has dimension {spec.initial.dim}, states {spec.states.dim}")
+    return spec
+
+
+def _hex(f: _Fields, key: str) -> str:
+    v = f.string(key)
+    assert v is not None
+    if len(v) != 64 or any(c not in "0123456789abcdef" for c in v):
+        raise FormatError(f.file, f"{f.path}.{key}", f"must be a lowercase hex sha256 (64 digits), got {v!r}")
+    return v
+
+
+def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
+    """Validate a decoded JSON document and build a Manifest."""
+    top = _Fields(file, obj)
+    check_version(file, top.raw("format"), top.raw("format_version"), MANIFEST_FORMAT, MANIFEST_VERSION)
+    pair = top.sub("pair")
+    systems = top.sub("systems")
+    grid = top.sub("grid")
+    model = top.sub("model")
+    assert pair and systems and grid and model
+    wit = grid.sub("witnesses")
+    assert wit is not None
+    wstep = wit.number("step", positive=True, optional=True)
+    wpoints = None
+    if wit.has("points"):
+        pts = wit.raw("points")
+        if not isinstance(pts, list) or not pts:
+            raise FormatError(file, "grid.witnesses.points", "must be a non-empty list of points")
+        try:
+            arr = np.asarray(pts, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise FormatError(file, "grid.witnesses.points", "must be a list of equal-length number lists") from None
+        if arr.ndim != 2 or not np.all(np.isfinite(arr)):
+            raise FormatError(file, "grid.witnesses.points", "must be a list of equal-length finite number lists")
+        wpoints = tuple(tuple(float(v) for v in row) for row in arr)
+    if wstep is None and wpoints is None:
+        raise FormatError(file, "grid.witnesses", "needs 'step' (a grid over X0) or 'points'")
+    training = top.raw("training", optional=True) or {}
+    claims = top.raw("claims", optional=True) or {}
+    provenance = top.raw("provenance", optional=True) or {}
+    for key, val in (("training", training), ("claims", claims), ("provenance", provenance)):
+        if not isinstance(val, dict):
+            raise FormatError(file, key, "must be an object")
+    for key, val in claims.items():
+        if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float))):
+            raise FormatError(file, f"claims.{key}", f"must be a number, got {json.dumps(val)}")
+    return Manifest(
+        case=pair.string("case") or "",
+        constants=pair.string("constants") or "",
+        source_sha256=_hex(pair, "source_sha256"),
+        target=_system(systems.sub("target")),  # type: ignore[arg-type]
+        source=_system(systems.sub("source")),  # type: ignore[arg-type]
+        epsilon=top.number("epsilon", positive=True),
+        delta=top.number("delta", nonneg=True),
+        grid=Grid(
+            state_step=grid.number("state_step", positive=True),
+            input_step=grid.number("input_step", positive=True),
+            initial_step=grid.number("initial_step", positive=True),
+            witness_step=wstep,
+            witness_points=wpoints,
+        ),
+        model_sha256=_hex(model, "sha256"),
+        model_file=model.string("file", optional=True) or "model.onnx",
+        training=training,
+        claims=claims,
+        provenance=provenance,
+        format_version=str(top.raw("format_version")),
+    )
+
+
+def read_manifest(path: str | Path) -> Manifest:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise FormatError(path.name, None, f"cannot be read ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise FormatError(path.name, None, "is not UTF-8 text") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise FormatError(path.name, None, f"is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    return parse_manifest(obj, path.name)
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write JSON to a temporary name in the same folder, then rename: never half-written."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def write_manifest(path: str | Path, manifest: Manifest) -> None:
+    write_json_atomic(path, manifest.to_json())

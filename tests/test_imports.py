@@ -1,0 +1,23 @@
+"""The certifier side never imports torch (a fresh interpreter proves it)."""
+
+import subprocess
+import sys
+
+CODE = """
+import sys
+import formats, cases, certifier
+import formats.manifest, formats.model, formats.certificate, formats.network
+import cases.audit, cases.cli, cases.demo, cases.linear, cases.vehicle, cases.double_pendulum
+import certifier.load, certifier.bounds, certifier.cover, certifier.checks, certifier.engine
+import certifier.report, certifier.cli
+for name in cases.BUILTIN:
+    cases.load(name)
+assert 'torch' not in sys.modules, [m for m in sys.modules if m.startswith('torch')]
+print('ok')
+"""
+
+
+def test_certifier_side_imports_without_torch():
+    out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
