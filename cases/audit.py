@@ -85,18 +85,14 @@ def _pairs(box: Box, rng, count: int, step: np.ndarray):
     return a, b
 
 
-def audit_constant(
-    sys: System, kind: str, *, samples: int = 4000, rounds: int = 60, seed: int = 0
-) -> ConstantAudit:
+def audit_constant(sys: System, kind: str, *, samples: int = 4000, rounds: int = 60, seed: int = 0) -> ConstantAudit:
     """Largest observed ratio for one constant of one system (``kind`` in L_x, L_u, L_h)."""
     rng = np.random.default_rng(seed)
     declared = {"L_x": sys.lipschitz.x, "L_u": sys.lipschitz.u, "L_h": sys.lipschitz.h}[kind]
     # Output constants are relied on slightly outside the box (successor points): sample wider.
     xbox = sys.states.enlarged(0.25 * float(np.max(sys.states.width))) if kind == "L_h" else sys.states
     vary = sys.inputs if kind == "L_u" else xbox
-    rel = np.concatenate(
-        [np.full(samples // 2, 1e-5), 10.0 ** rng.uniform(-4, 0, samples - samples // 2)]
-    )
+    rel = np.concatenate([np.full(samples // 2, 1e-5), 10.0 ** rng.uniform(-4, 0, samples - samples // 2)])
     x = _corner_biased(xbox, rng, samples)
     u = _corner_biased(sys.inputs, rng, samples)
     if kind == "L_u":
@@ -124,7 +120,11 @@ def audit_constant(
         nr = _ratios(kind, sys, na, nb, nu, nub)
         better = nr > r
         a[better], b[better], u[better], ub[better], r[better] = (
-            na[better], nb[better], nu[better], nub[better], nr[better],
+            na[better],
+            nb[better],
+            nu[better],
+            nub[better],
+            nr[better],
         )
     i = int(np.argmax(r))
     return ConstantAudit(

@@ -18,7 +18,9 @@ from rich.table import Table
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("case")
 @click.option("--constants", default=None, help="Constant set: sound (default) or paper.")
-@click.option("--samples", type=click.IntRange(min=10), default=20000, show_default=True, help="Random pairs per constant.")
+@click.option(
+    "--samples", type=click.IntRange(min=10), default=20000, show_default=True, help="Random pairs per constant."
+)
 @click.option("--rounds", type=click.IntRange(min=0), default=120, show_default=True, help="Local-search rounds.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
@@ -40,7 +42,13 @@ def main(case, constants, samples, rounds, seed, as_json):
     for col in ("system", "constant", "declared", "largest ratio seen", "verdict"):
         table.add_column(col)
     for r in results:
-        table.add_row(r.system, r.name, f"{r.declared:g}", f"{r.observed:.6g}", "[red]REFUTED[/red]" if r.refuted else "not refuted")
+        table.add_row(
+            r.system,
+            r.name,
+            f"{r.declared:g}",
+            f"{r.observed:.6g}",
+            "[red]REFUTED[/red]" if r.refuted else "not refuted",
+        )
     console.print(table)
     refuted = [r for r in results if r.refuted]
     for r in refuted:

@@ -99,12 +99,15 @@ def make(constants: str = "sound") -> Pair:
     )
 
 
-def reference_networks(*, k_gain: float = 1.0, k_bias: float = 0.0, clamp: bool = True, ignore_q: bool = False):
+def reference_networks(
+    *, k_gain: float = 1.0, k_bias: float = 0.0, clamp: bool = True, ignore_q: bool = False, slab: float | None = None
+):
     """The hand-written relation and interface as exact ReLU networks (``formats.network.Network``).
 
     z(p, q, xh) = 0.7 - relu(q) - relu(-q); K = clamp_U(relu(G v + M) - M) with G the interface gain
     above and M = 20 (larger than |G v| on the boxes, so the ReLU is the identity there). The keyword
-    arguments plant bugs for the tests: a wrong gain, a bias, no clamp, a relation that ignores q.
+    arguments plant bugs for the tests: a wrong gain, a bias, no clamp, a relation that ignores q, and
+    ``slab=q0``: the relation z = 0.005 - |q - q0|, a slab thinner than a grid cell.
     """
     import numpy as np
 
@@ -112,6 +115,14 @@ def reference_networks(*, k_gain: float = 1.0, k_bias: float = 0.0, clamp: bool 
 
     if ignore_q:  # z = 0.7 everywhere: R = T, wider than any invariant set
         z = mlp([(np.zeros((1, 3)), np.array([0.7]))], ("x", "x_hat"))
+    elif slab is not None:
+        z = mlp(
+            [
+                (np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]), np.array([-slab, slab])),
+                (np.array([[-1.0, -1.0]]), np.array([0.005])),
+            ],
+            ("x", "x_hat"),
+        )
     else:
         z = mlp(
             [(np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]), np.zeros(2)), (np.array([[-1.0, -1.0]]), np.array([0.7]))],

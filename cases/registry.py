@@ -36,14 +36,12 @@ def _from_module(module, attr: str, ref: str, constants: str | None) -> Pair:
         if "constants" in params:
             sets = getattr(module, "CONSTANTS", None)
             if constants is not None and sets is not None and constants not in sets:
-                raise CaseError(
-                    f"case '{ref}': unknown constant set '{constants}' (available: {', '.join(sets)})"
-                )
+                raise CaseError(f"case '{ref}': unknown constant set '{constants}' (available: {', '.join(sets)})")
             pair = obj(constants=constants) if constants is not None else obj()
-        elif constants is not None:
-            raise CaseError(f"case '{ref}': it has no constant sets")
         else:
             pair = obj()
+            if isinstance(pair, Pair) and constants not in (None, pair.constants):
+                raise CaseError(f"case '{ref}': constant set '{constants}' is not available")
         if isinstance(pair, Pair):
             return pair
     raise CaseError(f"case '{ref}': '{attr}' is neither a Pair nor a function returning one")
@@ -63,8 +61,7 @@ def load(ref: str, constants: str | None = None) -> Pair:
         return _with_reference(pair, ref)
     if ":" not in ref:
         raise CaseError(
-            f"unknown case '{ref}' (built-in: {', '.join(BUILTIN)}; or 'package.module:attr', "
-            "'path/file.py:attr')"
+            f"unknown case '{ref}' (built-in: {', '.join(BUILTIN)}; or 'package.module:attr', 'path/file.py:attr')"
         )
     target, attr = ref.rsplit(":", 1)
     if target.endswith(".py"):

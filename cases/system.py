@@ -7,8 +7,9 @@ the array module passed in (``xp`` is ``numpy`` or ``torch``), batch-first: stat
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -47,7 +48,7 @@ class Box:
     def width(self) -> np.ndarray:
         return self.high - self.low
 
-    def contains(self, other: "Box") -> bool:
+    def contains(self, other: Box) -> bool:
         """True when ``other`` lies inside this box."""
         return bool(np.all(other.low >= self.low) and np.all(other.high <= self.high))
 
@@ -55,18 +56,14 @@ class Box:
         """Uniform samples, shape ``(count, dim)``."""
         return rng.uniform(self.low, self.high, size=(count, self.dim))
 
-    def enlarged(self, margin: float) -> "Box":
+    def enlarged(self, margin: float) -> Box:
         return Box(self.low - margin, self.high + margin)
 
     def to_json(self) -> dict:
         return {"low": self.low.tolist(), "high": self.high.tolist()}
 
     def __eq__(self, other: object) -> bool:
-        return (
-            isinstance(other, Box)
-            and np.array_equal(self.low, other.low)
-            and np.array_equal(self.high, other.high)
-        )
+        return isinstance(other, Box) and np.array_equal(self.low, other.low) and np.array_equal(self.high, other.high)
 
     def __hash__(self) -> int:
         return hash((tuple(self.low.tolist()), tuple(self.high.tolist())))

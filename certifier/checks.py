@@ -15,6 +15,7 @@ import numpy as np
 
 from cases.audit import audit_system
 from cases.system import System
+from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
 from certifier.cover import AxisGrid, TCover, witnesses
 from certifier.load import Loaded, with_spec
@@ -73,7 +74,7 @@ class Problem:
     witnesses: np.ndarray
 
     @staticmethod
-    def build(loaded: Loaded, zb: Bounds, kb: Bounds) -> "Problem":
+    def build(loaded: Loaded, zb: Bounds, kb: Bounds) -> Problem:
         m = loaded.manifest
         target = with_spec(loaded.pair.target, m.target)
         source = with_spec(loaded.pair.source, m.source)
@@ -144,9 +145,13 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
     res = CheckResult("C1", "inputs: hashes, dimensions, boxes, clamp, declared constants", True)
     fail = res.reasons.append
     if loaded.model_sha256 != m.model_sha256:
-        fail(f"model sha256 {loaded.model_sha256} does not match the manifest's {m.model_sha256}: the certificate is for other weights")
+        fail(
+            f"model sha256 {loaded.model_sha256} does not match the manifest's {m.model_sha256}: the certificate is for other weights"
+        )
     if loaded.case_sha256 != m.source_sha256:
-        fail(f"case file sha256 {loaded.case_sha256} does not match the manifest's {m.source_sha256}: the certificate is for other dynamics")
+        fail(
+            f"case file sha256 {loaded.case_sha256} does not match the manifest's {m.source_sha256}: the certificate is for other dynamics"
+        )
     n, nh, mh, mt = pair.target.n, pair.source.n, pair.source.m, pair.target.m
     want = {"x": n, "x_hat": nh, "u_hat": mh}
     for name, d in want.items():
@@ -161,7 +166,9 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
             if box.dim != case_box.dim:
                 fail(f"systems.{label}.{box_name} has dimension {box.dim}, the case's has {case_box.dim}")
             elif not case_box.contains(box):
-                fail(f"systems.{label}.{box_name} {box} is not inside the case's {case_box} (where its dynamics are declared)")
+                fail(
+                    f"systems.{label}.{box_name} {box} is not inside the case's {case_box} (where its dynamics are declared)"
+                )
         if spec.initial.dim == spec.states.dim and not spec.states.contains(spec.initial):
             fail(f"systems.{label}.initial is not inside systems.{label}.states")
         for key in ("x", "u", "h"):
@@ -228,8 +235,8 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
             Wc = W[w0 : w0 + wper]
             z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
             err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
-            mz = z - p.Lz * p.r0 - p.delta  # must be > 0
-            mh = p.eps - p.delta - err - Lhh * p.r0  # must be >= 0
+            mz = z - M.initial_z_radius(p) - M.delta(p)  # must be > 0
+            mh = p.eps - M.delta(p) - err - Lhh * p.r0  # must be >= 0
             score = np.minimum(mz, mh)
             j = np.argmax(score, axis=1)
             sc = score[np.arange(len(c)), j]
@@ -243,7 +250,7 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     if np.any(eq):
         for i in np.nonzero(eq)[0]:
             w = W[best_w[i]][None]
-            mz = p.zval(w, centres[i][None])[0] - p.Lz * p.r0 - p.delta
+            mz = p.zval(w, centres[i][None])[0] - M.initial_z_radius(p) - M.delta(p)
             failed[i] = not mz > 0
     viol = failed & ~centre_ok
     res.counts = {
@@ -255,9 +262,11 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
         "inconclusive": int((failed & centre_ok).sum()),
     }
     res.margins = {"min_best_witness_margin": float(np.min(best)) if len(best) else None}
-    order = np.lexsort((np.arange(len(best)), best))[:WORST]
-    res.worst = {
-        "initial": [
+
+    def rows(mask):
+        sel = np.nonzero(mask)[0]
+        order = sel[np.lexsort((sel, best[sel]))[:WORST]]
+        return [
             {
                 "centre": centres[i].tolist(),
                 "half_width": p.r0,
@@ -267,7 +276,15 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
             }
             for i in order
         ]
+
+    res.worst = {
+        "initial": {
+            "violated": rows(viol),
+            "inconclusive": rows(failed & ~viol),
+            "tightest": rows(np.ones(len(best), bool)),
+        }
     }
+    res.worst["initial"] = {g: v for g, v in res.worst["initial"].items() if v}
     if failed.any():
         res.passed = False
         res.reasons.append(
@@ -298,21 +315,20 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
     st = _empty_stats()
     st["cells"] = len(X)
     mins = {s: np.inf for s in SUBCHECKS}
-    worst: dict[str, list] = {s: [] for s in SUBCHECKS}
+    worst: dict[str, dict] = {s: {} for s in SUBCHECKS}
     if len(X) == 0:
         return {"stats": st, "mins": mins, "worst": worst}
     r = p.tcover.r
     t, s = p.target, p.source
+    dl = M.delta(p)
     zc = p.zval(X, XH)
-    out = zc + p.Lz * r < -p.delta
+    out = zc + M.out_radius(p, r) < -dl
     st["out_cells"] = int(out.sum())
     act = np.nonzero(~out)[0]
     st["active_cells"] = len(act)
     J = len(p.ucentres)
-    kappa = p.LK * max(r, p.rho)
-    rho = t.lipschitz.x * r + t.lipschitz.u * kappa
-    rhoh = s.lipschitz.x * r + s.lipschitz.u * p.rho
-    big = max(rho, rhoh)
+    _kappa, rho, rhoh = M.step_radii(p, r)
+    zrad = M.successor_z_radius(p, rho, rhoh)
     Xl, Xh_ = t.states.low, t.states.high
     Sl, Sh = s.states.low, s.states.high
     per = max(1, chunk // J)
@@ -324,7 +340,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
         k = p.k.forward(np.concatenate([x, xh, uh], axis=1))
         y = t.step(x, k, np)
         yh = s.step(xh, uh, np)
-        exempt = np.any((yh + rhoh + p.delta < Sl) | (yh - rhoh - p.delta > Sh), axis=1)
+        exempt = np.any((yh + rhoh + dl < Sl) | (yh - rhoh - dl > Sh), axis=1)
         live = ~exempt
         st["pairs"] += len(ci)
         st["exempt"] += int(exempt.sum())
@@ -332,11 +348,11 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
             continue
         ci, uj, x, xh, y, yh = ci[live], uj[live], x[live], xh[live], y[live], yh[live]
         room = np.minimum(y - Xl, Xh_ - y)
-        mb = np.min(room, axis=1) - rho - p.delta
+        mb = np.min(room, axis=1) - rho - dl
         err = np.max(np.abs(t.output(y, np) - s.output(yh, np)), axis=1)
-        mc = p.eps - p.delta - err - t.lipschitz.h * rho - s.lipschitz.h * rhoh
+        mc = p.eps - dl - err - t.lipschitz.h * rho - s.lipschitz.h * rhoh
         zy = p.zval(y, yh)
-        md = zy - p.Lz * big - p.delta
+        md = zy - zrad - dl
         # A genuine counterexample: the centre pair is in R, its source successor stays in Xh and
         # the radius-free check fails there.
         cerr = np.max(np.abs(t.output(x, np) - s.output(xh, np)), axis=1)
@@ -347,25 +363,30 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
             "d_relation": (md, ~(md > 0), genuine & (zy < 0)),
         }
         for name, (margin, failed, viol) in checks.items():
+            violated = failed & viol
             st[f"{name}_failed"] += int(failed.sum())
-            st[f"{name}_violated"] += int((failed & viol).sum())
+            st[f"{name}_violated"] += int(violated.sum())
             mins[name] = min(mins[name], float(np.min(margin)))
-            order = _worst_order(margin, idx[ci], uj)[:WORST]
-            worst[name].extend(
-                {
-                    "key": (float(margin[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
-                    "x": x[i].tolist(),
-                    "x_hat": xh[i].tolist(),
-                    "u_hat": p.ucentres[uj[i]].tolist(),
-                    "half_width": r,
-                    "input_half_width": p.rho,
-                    "margin": float(margin[i]),
-                    "status": "violated" if (failed[i] and viol[i]) else ("inconclusive" if failed[i] else "pass"),
-                }
-                for i in order
-            )
-        for name in SUBCHECKS:
-            worst[name] = merge_worst(worst[name])
+            for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
+                sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
+                if len(sel) == 0:
+                    continue
+                order = sel[_worst_order(margin[sel], idx[ci[sel]], uj[sel])[:WORST]]
+                rows = worst[name].setdefault(group, [])
+                rows.extend(
+                    {
+                        "key": (float(margin[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
+                        "x": x[i].tolist(),
+                        "x_hat": xh[i].tolist(),
+                        "u_hat": p.ucentres[uj[i]].tolist(),
+                        "half_width": r,
+                        "input_half_width": p.rho,
+                        "margin": float(margin[i]),
+                        "status": "violated" if violated[i] else ("inconclusive" if failed[i] else "pass"),
+                    }
+                    for i in order
+                )
+                worst[name][group] = merge_worst(rows)
     return {"stats": st, "mins": mins, "worst": worst}
 
 
@@ -382,13 +403,14 @@ def merge_worst(rows: list) -> list:
 def merge_blocks(results: list[dict]) -> dict:
     st = _empty_stats()
     mins = {s: np.inf for s in SUBCHECKS}
-    worst: dict[str, list] = {s: [] for s in SUBCHECKS}
+    worst: dict[str, dict] = {s: {} for s in SUBCHECKS}
     for res in results:
         for key, v in res["stats"].items():
             st[key] += v
         for name in SUBCHECKS:
             mins[name] = min(mins[name], res["mins"][name])
-            worst[name] = merge_worst(worst[name] + res["worst"][name])
+            for group, rows in res["worst"][name].items():
+                worst[name][group] = merge_worst(worst[name].get(group, []) + rows)
     return {"stats": st, "mins": mins, "worst": worst}
 
 
@@ -399,7 +421,14 @@ def c3_result(merged: dict) -> CheckResult:
     for name in SUBCHECKS:
         res.counts[f"{name}_inconclusive"] = st[f"{name}_failed"] - st[f"{name}_violated"]
     res.margins = {name: (None if not np.isfinite(v) else v) for name, v in mins.items()}
-    res.worst = {name: [{k: v for k, v in row.items() if k != "key"} for row in rows] for name, rows in worst.items()}
+    res.worst = {
+        name: {
+            g: [{k: v for k, v in row.items() if k != "key"} for row in worst[name][g]]
+            for g in ("violated", "inconclusive", "tightest")
+            if g in worst[name]
+        }
+        for name in SUBCHECKS
+    }
     labels = {
         "b_domain": "(b) target successor box leaves X",
         "c_output": "(c) successor outputs not epsilon-close with margin",
@@ -416,4 +445,14 @@ def c3_result(merged: dict) -> CheckResult:
     return res
 
 
-__all__ = ["CheckResult", "Problem", "check_c0", "check_c1", "check_c2", "step_block", "merge_blocks", "c3_result", "dataclasses"]
+__all__ = [
+    "CheckResult",
+    "Problem",
+    "check_c0",
+    "check_c1",
+    "check_c2",
+    "step_block",
+    "merge_blocks",
+    "c3_result",
+    "dataclasses",
+]

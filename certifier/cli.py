@@ -35,11 +35,19 @@ class Progress:
         self.cells += cells
         rate = self.cells / max(time.perf_counter() - self.t0, 1e-9)
         if self.console.is_terminal:
-            from rich.progress import BarColumn, Progress as RP, TextColumn, TimeRemainingColumn
+            from rich.progress import BarColumn, TextColumn, TimeRemainingColumn
+            from rich.progress import Progress as RP
 
             if self.bar is None:
-                self.bar = RP(TextColumn("C3 step"), BarColumn(), TextColumn("{task.completed}/{task.total} blocks"),
-                              TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=self.console, transient=True)
+                self.bar = RP(
+                    TextColumn("C3 step"),
+                    BarColumn(),
+                    TextColumn("{task.completed}/{task.total} blocks"),
+                    TextColumn("{task.fields[rate]}"),
+                    TimeRemainingColumn(),
+                    console=self.console,
+                    transient=True,
+                )
                 self.bar.start()
                 self.task = self.bar.add_task("C3", total=total, rate="")
             self.bar.update(self.task, completed=done, rate=f"{rate:,.0f} cells/s")
@@ -55,11 +63,28 @@ class Progress:
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.argument("manifest", type=click.Path(dir_okay=False))
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, allow_dash=True), help="Write the full JSON report here ('-' for stdout).")
-@click.option("--junit", "junit_path", type=click.Path(dir_okay=False), help="Write a JUnit XML file (one test case per check).")
-@click.option("--workers", type=click.IntRange(min=0), default=0, show_default=True, help="Worker processes (0: all cores).")
-@click.option("--chunk-size", type=click.IntRange(min=1), default=16384, show_default=True, help="Cells per block (memory bound).")
-@click.option("--max-pairs", type=click.IntRange(min=1), default=300_000_000, show_default=True, help="Refuse grids with more (cell, input) pairs.")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(dir_okay=False, allow_dash=True),
+    help="Write the full JSON report here ('-' for stdout).",
+)
+@click.option(
+    "--junit", "junit_path", type=click.Path(dir_okay=False), help="Write a JUnit XML file (one test case per check)."
+)
+@click.option(
+    "--workers", type=click.IntRange(min=0), default=0, show_default=True, help="Worker processes (0: all cores)."
+)
+@click.option(
+    "--chunk-size", type=click.IntRange(min=1), default=16384, show_default=True, help="Cells per block (memory bound)."
+)
+@click.option(
+    "--max-pairs",
+    type=click.IntRange(min=1),
+    default=300_000_000,
+    show_default=True,
+    help="Refuse grids with more (cell, input) pairs.",
+)
 @click.option("--force", is_flag=True, help="Run even above --max-pairs.")
 @click.option("--all-checks", is_flag=True, help="Run C2 and C3 even when an earlier grid check fails.")
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict line on stderr.")
@@ -69,7 +94,9 @@ def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs,
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1."""
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     try:
-        code = _run(console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet)
+        code = _run(
+            console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet
+        )
     except FormatError as exc:
         console.print(f"nsr-certify: bad input: {exc}", markup=False)
         code = EXIT_INPUT
@@ -81,7 +108,9 @@ def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs,
     sys.exit(code)
 
 
-def _run(console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet) -> int:
+def _run(
+    console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet
+) -> int:
     from certifier.engine import Options, TooExpensive, run
     from certifier.load import load
     from certifier.report import build_report, summary_lines, write_junit
@@ -93,7 +122,9 @@ def _run(console, model, manifest, json_path, junit_path, workers, chunk_size, m
         loaded = load(model, manifest)
     for w in caught:
         console.print(f"nsr-certify: warning: {w.message}", markup=False)
-    say(f"case {loaded.manifest.case} ({loaded.manifest.constants}), epsilon {loaded.manifest.epsilon:g}, delta {loaded.manifest.delta:g}")
+    say(
+        f"case {loaded.manifest.case} ({loaded.manifest.constants}), epsilon {loaded.manifest.epsilon:g}, delta {loaded.manifest.delta:g}"
+    )
     opts = Options(workers=workers, chunk_size=chunk_size, max_pairs=max_pairs, force=force, fail_fast=not all_checks)
     try:
         outcome = run(loaded, opts, say=say, progress=Progress(console, not quiet))

@@ -30,7 +30,7 @@ class AxisGrid:
     counts: np.ndarray
 
     @staticmethod
-    def over(box: Box, step: float) -> "AxisGrid":
+    def over(box: Box, step: float) -> AxisGrid:
         width = box.width
         counts = np.maximum(1, np.ceil(width / step - 1e-9)).astype(np.int64)
         return AxisGrid(box.low.copy(), width / counts, counts)
@@ -60,7 +60,9 @@ class TCover:
     def __init__(self, target: System, source: System, state_step: float, epsilon: float) -> None:
         self.target, self.source = target, source
         self.n, self.nh = target.n, source.n
-        self.grid = AxisGrid.over(Box(np.r_[target.states.low, source.states.low], np.r_[target.states.high, source.states.high]), state_step)
+        self.grid = AxisGrid.over(
+            Box(np.r_[target.states.low, source.states.low], np.r_[target.states.high, source.states.high]), state_step
+        )
         self.r = self.grid.radius
         self.window = epsilon + (target.lipschitz.h + source.lipschitz.h) * self.r
         ct, cs = target.output_coords, source.output_coords
@@ -92,11 +94,15 @@ class TCover:
         idx = np.zeros((m, self.n + self.nh), dtype=np.int64)
         idx[:, self.free] = base
         if self.mode == "projection":
-            offsets = np.stack(np.meshgrid(*[np.arange(w) for w in self.widths], indexing="ij"), -1).reshape(-1, len(self.widths))
+            offsets = np.stack(np.meshgrid(*[np.arange(w) for w in self.widths], indexing="ij"), -1).reshape(
+                -1, len(self.widths)
+            )
             idx = np.repeat(idx, offsets.shape[0], axis=0)
             for k, (dt, ds) in enumerate(zip(self.out_t, self.out_s)):
                 src_c = self.grid.low[ds] + (idx[:, ds] + 0.5) * self.grid.steps[ds]
-                first = np.floor((src_c - self.window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(np.int64) - 1
+                first = (
+                    np.floor((src_c - self.window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(np.int64) - 1
+                )
                 idx[:, dt] = first + np.tile(offsets[:, k], m)
             ok = np.all((idx[:, self.out_t] >= 0) & (idx[:, self.out_t] < self.grid.counts[self.out_t]), axis=1)
             idx = idx[ok]

@@ -9,13 +9,12 @@ are fixed slices of the cover's enumeration, each row's arithmetic does not depe
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
-from typing import Callable
-
-import multiprocessing as mp
 
 from certifier.bounds import Bounds
 from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, merge_blocks, step_block
@@ -33,6 +32,7 @@ class Options:
     force: bool = False
     fail_fast: bool = True
     audit_samples: int = 4000
+    parallel_min_seconds: float = 3.0  # below this estimated serial time, run in-process
 
 
 class TooExpensive(Exception):
@@ -91,9 +91,20 @@ def _problem(m, pair, z, k, Lz, LK) -> Problem:
     ugrid = AxisGrid.over(source.inputs, m.grid.input_step)
     s0grid = AxisGrid.over(source.initial, m.grid.initial_step)
     return Problem(
-        target=target, source=source, z=z, k=k, Lz=Lz, LK=LK, eps=m.epsilon, delta=m.delta,
-        tcover=TCover(target, source, m.grid.state_step, m.epsilon), ugrid=ugrid,
-        ucentres=ugrid.all_centres(), rho=ugrid.radius, s0grid=s0grid, r0=s0grid.radius,
+        target=target,
+        source=source,
+        z=z,
+        k=k,
+        Lz=Lz,
+        LK=LK,
+        eps=m.epsilon,
+        delta=m.delta,
+        tcover=TCover(target, source, m.grid.state_step, m.epsilon),
+        ugrid=ugrid,
+        ucentres=ugrid.all_centres(),
+        rho=ugrid.radius,
+        s0grid=s0grid,
+        r0=s0grid.radius,
         witnesses=witnesses(target.initial, m.grid.witness_step, m.grid.witness_points),
     )
 
@@ -170,7 +181,7 @@ def run(
     dt = max(time.perf_counter() - tc, 1e-6)
     workers = opts.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(blocks) - 1)) if len(blocks) > 1 else 1
-    if dt * (len(blocks) - 1) < 3.0:  # starting worker processes would cost more than it saves
+    if dt * (len(blocks) - 1) < opts.parallel_min_seconds:  # starting worker processes would cost more than it saves
         workers = 1
     est = dt * (len(blocks) - 1) / workers
     cost["estimated_seconds"] = round(est, 1)

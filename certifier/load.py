@@ -100,13 +100,21 @@ def crosscheck(loaded: Loaded, seed: int = 0) -> float:
     try:
         z_ort, k_ort = onnxruntime_forward(loaded.model_bytes, x, xh, uh)
     except Exception as exc:
-        raise FormatError(loaded.model_path.name, None, f"onnxruntime cannot run it ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+        raise FormatError(
+            loaded.model_path.name,
+            None,
+            f"onnxruntime cannot run it ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})",
+        ) from None
     z_np = loaded.z.forward(np.concatenate([x, xh], axis=1))
     k_np = loaded.k.forward(np.concatenate([x, xh, uh], axis=1))
     worst = 0.0
     for name, a, b in (("z", z_np, z_ort), ("K", k_np, k_ort)):
         if a.shape != b.shape:
-            raise FormatError(loaded.model_path.name, f"output '{name}'", f"has shape {b.shape} in onnxruntime, {a.shape} in nsr's reading")
+            raise FormatError(
+                loaded.model_path.name,
+                f"output '{name}'",
+                f"has shape {b.shape} in onnxruntime, {a.shape} in nsr's reading",
+            )
         scale = 1.0 + float(np.max(np.abs(a)))
         diff = float(np.max(np.abs(a - b)))
         if not np.isfinite(diff) or diff > 1e-4 * scale:

@@ -56,7 +56,11 @@ def paper_conditions(loaded: Loaded, outcome: Outcome) -> dict:
         "eta": eta,
         "gamma": gamma,
         "n_lip1": {"lhs": lip1, "rhs": gamma, "holds": None if gamma is None else lip1 <= gamma},
-        "n_lip1.5": {"lhs": lip15, "rhs": None if eta is None else 2 * eta, "holds": None if eta is None else lip15 <= 2 * eta},
+        "n_lip1.5": {
+            "lhs": lip15,
+            "rhs": None if eta is None else 2 * eta,
+            "holds": None if eta is None else lip15 <= 2 * eta,
+        },
         "n_lip2": {"lhs": lip2, "rhs": eta, "holds": None if eta is None else lip2 <= eta},
     }
     return out
@@ -148,23 +152,29 @@ def summary_lines(report: dict) -> list[str]:
     )
     for c in report["checks"]:
         mark = {"pass": "PASS", "fail": "FAIL", "not run": "----"}[c["status"]]
-        counts = ", ".join(f"{k}={v:,}" for k, v in c["counts"].items() if isinstance(v, int) and v) if c["counts"] else ""
+        counts = (
+            ", ".join(f"{k}={v:,}" for k, v in c["counts"].items() if isinstance(v, int) and v) if c["counts"] else ""
+        )
         lines.append(f"{mark} {c['name']} {c['title']}" + (f"  [{counts}]" if counts else ""))
         for r in c["reasons"]:
             lines.append(f"     - {r}")
         if c["status"] == "fail":
-            for sub, rows in c["worst"].items():
-                for row in rows[:3]:
-                    if row.get("status") in ("violated", "inconclusive"):
+            for sub, groups in c["worst"].items():
+                for group in ("violated", "inconclusive"):
+                    for row in groups.get(group, [])[:2]:
                         where = {k: row[k] for k in ("x", "x_hat", "u_hat", "centre", "best_witness") if k in row}
-                        lines.append(f"       worst {sub}: {row['status']} margin {row['margin']:.4g} at {where}")
+                        lines.append(f"       worst {sub} ({group}): margin {row['margin']:.4g} at {where}")
     pc = report["paper_conditions"]
+
     def fmt(key):
         c = pc[key]
         holds = "?" if c["holds"] is None else ("holds" if c["holds"] else "fails")
         rhs = "-" if c["rhs"] is None else f"{c['rhs']:.4g}"
         return f"{key}: {c['lhs']:.4g} <= {rhs} {holds}"
-    lines.append("paper's conditions (informative only): " + "; ".join(fmt(k) for k in ("n_lip1", "n_lip1.5", "n_lip2")))
+
+    lines.append(
+        "paper's conditions (informative only): " + "; ".join(fmt(k) for k in ("n_lip1", "n_lip1.5", "n_lip2"))
+    )
     lines.append(f"verdict: {report['verdict']}")
     if report["claim"]:
         lines.append("proven: " + report["claim"])

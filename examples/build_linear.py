@@ -1,6 +1,6 @@
 """Build examples/linear: the hand-written certificate of the linear pair (no torch, no training).
 
-    python examples/build_linear.py [OUT_DIR]
+python examples/build_linear.py [OUT_DIR]
 """
 
 from __future__ import annotations
@@ -14,17 +14,38 @@ from formats.certificate import write_certificate
 from formats.manifest import Grid
 
 
-def build(out_dir: str | Path, **bugs) -> tuple[Path, Path]:
+def build(
+    out_dir: str | Path,
+    *,
+    grid: dict | None = None,
+    epsilon: float | None = None,
+    delta: float = 1e-6,
+    witness_points=None,
+    target=None,
+    source=None,
+    **bugs,
+) -> tuple[Path, Path]:
+    """Write the certificate; ``grid``, ``epsilon``, ``delta``, ``witness_points`` and the boxes can be
+    overridden, and ``bugs`` go to ``reference_networks`` (the tests plant bugs this way)."""
     pair = cases.load("linear")
     z, k = reference_networks(**bugs)
-    d = pair.defaults
+    d = {**pair.defaults, **(grid or {})}
     return write_certificate(
         out_dir,
         pair,
         z,
         k,
-        epsilon=d["epsilon"],
-        grid=Grid(d["state_step"], d["input_step"], d["initial_step"], witness_step=d["initial_step"]),
+        epsilon=epsilon if epsilon is not None else d["epsilon"],
+        delta=delta,
+        target=target,
+        source=source,
+        grid=Grid(
+            d["state_step"],
+            d["input_step"],
+            d["initial_step"],
+            witness_step=None if witness_points is not None else d["initial_step"],
+            witness_points=witness_points,
+        ),
         training={"eta": d["eta"], "gamma": d["gamma"], "seed": None, "iterations": 0, "method": "hand-written"},
         claims={"L_z": 2.0, "L_V": 0.5, "L_K": 12.25},
     )

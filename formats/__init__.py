@@ -12,6 +12,20 @@ from formats.model import build_model, parse_model, read_model, write_model
 from formats.network import Affine, Clamp, Network, Relu, mlp
 
 __all__ = [
-    "Affine", "Clamp", "FormatError", "Grid", "Manifest", "Network", "Relu", "SystemSpec", "build_model",
-    "mlp", "parse_manifest", "parse_model", "read_manifest", "read_model", "write_manifest", "write_model",
+    "Affine",
+    "Clamp",
+    "FormatError",
+    "Grid",
+    "Manifest",
+    "Network",
+    "Relu",
+    "SystemSpec",
+    "build_model",
+    "mlp",
+    "parse_manifest",
+    "parse_model",
+    "read_manifest",
+    "read_model",
+    "write_manifest",
+    "write_model",
 ]

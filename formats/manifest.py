@@ -116,7 +116,7 @@ class _Fields:
             raise FormatError(self.file, self._p(key), "is missing")
         return self.obj[key]
 
-    def sub(self, key: str, optional: bool = False) -> "_Fields | None":
+    def sub(self, key: str, optional: bool = False) -> _Fields | None:
         v = self.raw(key, optional)
         return None if v is None else _Fields(self.file, v, self._p(key))
 
@@ -147,7 +147,9 @@ class _Fields:
             or not v
             or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in v)
         ):
-            raise FormatError(self.file, self._p(key), f"must be a non-empty list of finite numbers, got {json.dumps(v)}")
+            raise FormatError(
+                self.file, self._p(key), f"must be a non-empty list of finite numbers, got {json.dumps(v)}"
+            )
         return np.asarray(v, dtype=np.float64)
 
     def box(self, key: str) -> Box:
@@ -159,7 +161,7 @@ class _Fields:
         bad = np.nonzero(lo > hi)[0]
         if bad.size:
             i = int(bad[0])
-            raise FormatError(self.file, b._p("low"), f"[{i}] = {lo[i]} is above high[{i}] = {hi[i]}")
+            raise FormatError(self.file, f"{b._p('low')}[{i}]", f"= {lo[i]} is above high[{i}] = {hi[i]}")
         return Box(lo, hi)
 
 

@@ -71,10 +71,7 @@ def _branch_nodes(prefix: str, net: Network, out_name: str, inits: list, nodes: 
 def build_model(z: Network, k: Network, dims: tuple[int, int, int], metadata: dict | None = None):
     """An ``onnx.ModelProto`` holding both networks; ``dims`` = (n, nh, mh)."""
     n, nh, mh = dims
-    inputs = [
-        helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", d])
-        for name, d in zip(INPUTS, (n, nh, mh))
-    ]
+    inputs = [helper.make_tensor_value_info(name, TensorProto.FLOAT, ["N", d]) for name, d in zip(INPUTS, (n, nh, mh))]
     outputs = [
         helper.make_tensor_value_info("z", TensorProto.FLOAT, ["N", 1]),
         helper.make_tensor_value_info("K", TensorProto.FLOAT, ["N", k.out_dim]),
@@ -228,8 +225,16 @@ def _layer_of(file: str, node, inits: dict, dim: int) -> Layer:
             return Affine(np.diag(c), np.zeros(dim), "scale", node.name)
         return Affine(np.eye(dim), -c if op == "Sub" else c, "bias", node.name)
     if op == "Clip":
-        lo = _vector(file, node, node.input[1], inits, dim) if len(node.input) > 1 and node.input[1] else np.full(dim, -np.inf)
-        hi = _vector(file, node, node.input[2], inits, dim) if len(node.input) > 2 and node.input[2] else np.full(dim, np.inf)
+        lo = (
+            _vector(file, node, node.input[1], inits, dim)
+            if len(node.input) > 1 and node.input[1]
+            else np.full(dim, -np.inf)
+        )
+        hi = (
+            _vector(file, node, node.input[2], inits, dim)
+            if len(node.input) > 2 and node.input[2]
+            else np.full(dim, np.inf)
+        )
         return Clamp(lo, hi, node.name)
     c = _vector(file, node, [i for i in node.input if i in inits][0], inits, dim)
     if op == "Max":

@@ -41,7 +41,9 @@ def test_vehicle_reproduces_the_appendix():
     want = [x1 + 0.1 * v * np.sin(psi), x2 + 0.1 * v * np.cos(psi), de + 0.05, v - 0.025, psi + 0.1 * v * np.tan(de)]
     np.testing.assert_allclose(t.step(x, u, np)[0], want)
     xh = np.array([[0.3, 1.2, 0.4]])
-    np.testing.assert_allclose(s.step(xh, np.array([[0.2]]), np)[0], [0.3 + 0.1 * np.sin(0.4), 1.2 + 0.1 * np.cos(0.4), 0.42])
+    np.testing.assert_allclose(
+        s.step(xh, np.array([[0.2]]), np)[0], [0.3 + 0.1 * np.sin(0.4), 1.2 + 0.1 * np.cos(0.4), 0.42]
+    )
     np.testing.assert_allclose(t.output(x, np), [[0.3, 1.2]])
 
 
@@ -89,7 +91,11 @@ def test_double_pendulum_sound_lx_on_a_dense_grid():
     g, tau = 9.8, 0.01
     th1, w1, th2 = np.meshgrid(np.linspace(-0.5, 0.5, 81), np.linspace(-0.5, 0.5, 41), np.linspace(-0.5, 0.5, 81))
     d = th1 - th2
-    row = tau * np.abs(g * np.cos(th1) - np.cos(d) * w1**2) + tau * np.abs(np.cos(d)) * w1**2 + np.abs(1 - 2 * tau * np.sin(d) * w1)
+    row = (
+        tau * np.abs(g * np.cos(th1) - np.cos(d) * w1**2)
+        + tau * np.abs(np.cos(d)) * w1**2
+        + np.abs(1 - 2 * tau * np.sin(d) * w1)
+    )
     assert 1.1031 < row.max() <= 1.1032
     assert cases.load("double-pendulum").target.lipschitz.x == 1.1032
 
@@ -129,11 +135,34 @@ def test_demo_reference_interface_certifies_on_the_default_grid():
     k = Fn(lambda v: demo.interface(v[:, :2], v[:, 2:3], v[:, 3:4], np))
     z = Fn(lambda v: np.ones((len(v), 1)))
     # Infinity-norm Lipschitz constant of the interface on the boxes: sum of its largest partials.
-    lk = (demo.A1 / (2 * np.sqrt(0.25)) + demo.K12 + 1 / demo.TAU + demo.K12 + demo.A_HAT / (2 * np.sqrt(0.4)) + 1 / demo.TAU + 1) / demo.B
+    lk = (
+        demo.A1 / (2 * np.sqrt(0.25))
+        + demo.K12
+        + 1 / demo.TAU
+        + demo.K12
+        + demo.A_HAT / (2 * np.sqrt(0.4))
+        + 1 / demo.TAU
+        + 1
+    ) / demo.B
     ug = AxisGrid.over(s.inputs, d["input_step"])
     s0 = AxisGrid.over(s.initial, d["initial_step"])
-    p = Problem(t, s, z, k, 0.0, 3 * lk, d["epsilon"], 1e-6, TCover(t, s, d["state_step"], d["epsilon"]), ug,
-                ug.all_centres(), ug.radius, s0, s0.radius, witnesses(t.initial, d["initial_step"], None))
+    p = Problem(
+        t,
+        s,
+        z,
+        k,
+        0.0,
+        3 * lk,
+        d["epsilon"],
+        1e-6,
+        TCover(t, s, d["state_step"], d["epsilon"]),
+        ug,
+        ug.all_centres(),
+        ug.radius,
+        s0,
+        s0.radius,
+        witnesses(t.initial, d["initial_step"], None),
+    )
     res = c3_result(merge_blocks([step_block(p, a, b, 16384) for a, b in p.tcover.blocks(16384)]))
     assert res.passed, res.reasons
     assert res.counts["pairs"] > 1_000_000
