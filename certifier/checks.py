@@ -309,15 +309,19 @@ def _empty_stats() -> dict:
     }
 
 
-def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
-    """C3 on the T-cover cells of base indices [start, stop): counts, minimum margins, worst rows."""
+def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) -> dict:
+    """C3 on the T-cover cells of base indices [start, stop): counts, minimum margins, worst rows.
+
+    With ``collect > 0`` it also returns up to that many failing (x, x_hat, u_hat) rows (the trainer's
+    counterexamples); the certifier itself never collects."""
     idx, X, XH = p.tcover.cells(start, stop)
     st = _empty_stats()
     st["cells"] = len(X)
     mins = {s: np.inf for s in SUBCHECKS}
     worst: dict[str, dict] = {s: {} for s in SUBCHECKS}
+    failures: list[np.ndarray] = []
     if len(X) == 0:
-        return {"stats": st, "mins": mins, "worst": worst}
+        return {"stats": st, "mins": mins, "worst": worst, "failures": failures}
     r = p.tcover.r
     t, s = p.target, p.source
     dl = M.delta(p)
@@ -362,6 +366,10 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
             "c_output": (mc, mc < 0, genuine & (err > p.eps)),
             "d_relation": (md, ~(md > 0), genuine & (zy < 0)),
         }
+        if collect:
+            bad = (mb < 0) | (mc < 0) | ~(md > 0)
+            if bad.any() and sum(len(f) for f in failures) < collect:
+                failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
         for name, (margin, failed, viol) in checks.items():
             violated = failed & viol
             st[f"{name}_failed"] += int(failed.sum())
@@ -387,7 +395,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int) -> dict:
                     for i in order
                 )
                 worst[name][group] = merge_worst(rows)
-    return {"stats": st, "mins": mins, "worst": worst}
+    return {"stats": st, "mins": mins, "worst": worst, "failures": failures}
 
 
 def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np.ndarray:

@@ -1,0 +1,141 @@
+"""``nsr-train [CASE] --out DIR``: train V and K for a pair and write a certificate for nsr-certify.
+
+Exit codes: 0 trained and exported (whatever the in-process checks said: verdicts are nsr-certify's),
+2 usage (bad case name, bad flag), 3 bad input (a config file that cannot be read), 4 internal.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import click
+from rich.console import Console
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("case", required=False)
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder for model.onnx and manifest.json."
+)
+@click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file of training settings.")
+@click.option(
+    "--preset",
+    type=click.Choice(["default", "paper"]),
+    default="default",
+    show_default=True,
+    help="paper: the paper's architectures (V 5x20, K 5x200, N = 500).",
+)
+@click.option("--constants", default=None, help="The case's constant set (sound by default).")
+@click.option("--seed", type=int, default=None)
+@click.option("--epsilon", type=float, default=None)
+@click.option("--state-step", type=float, default=None)
+@click.option("--input-step", type=float, default=None)
+@click.option("--initial-step", type=float, default=None)
+@click.option("--max-minutes", type=float, default=None, help="Training budget (default 9).")
+@click.option("--max-rounds", type=int, default=None, help="Certification rounds at most.")
+@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
+@click.option("--quiet", "-q", is_flag=True)
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+def main(
+    case,
+    out_dir,
+    config_file,
+    preset,
+    constants,
+    seed,
+    epsilon,
+    state_step,
+    input_step,
+    initial_step,
+    max_minutes,
+    max_rounds,
+    resume,
+    quiet,
+    debug,
+):
+    """Train a neural simulation relation for CASE (default: demo) and export it to --out."""
+    import cases
+    from formats.errors import FormatError
+
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        from trainer.config import load_config
+
+        overrides = dict(
+            constants=constants,
+            seed=seed,
+            epsilon=epsilon,
+            state_step=state_step,
+            input_step=input_step,
+            initial_step=initial_step,
+            max_minutes=max_minutes,
+            max_rounds=max_rounds,
+        )
+        cfg = load_config(case, config_file, preset, overrides)
+        pair = cases.load(cfg.case, cfg.constants)
+    except cases.CaseError as exc:
+        console.print(f"nsr-train: {exc}", markup=False)
+        sys.exit(2)
+    except FormatError as exc:
+        console.print(f"nsr-train: bad input: {exc}", markup=False)
+        sys.exit(3)
+    try:
+        sys.exit(_run(console, cfg, pair, Path(out_dir), resume, quiet))
+    except ValueError as exc:
+        console.print(f"nsr-train: {exc}", markup=False)
+        sys.exit(2)
+    except Exception as exc:  # noqa: BLE001
+        if debug:
+            console.print_exception()
+        console.print(f"nsr-train: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
+        sys.exit(4)
+
+
+def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> int:
+    import torch
+
+    from trainer.export import export
+    from trainer.train import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = out / "checkpoint.pt"
+    if resume and not ckpt.is_file():
+        console.print(f"nsr-train: --resume: no checkpoint at {ckpt}", markup=False)
+        return 2
+    say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
+    device = "cuda available (not needed here: networks are small)" if torch.cuda.is_available() else "cpu"
+    say(
+        f"training {pair.name} ({pair.constants}): epsilon {cfg.epsilon:g}, steps {cfg.state_step:g}/{cfg.input_step:g}, "
+        f"seed {cfg.seed}, budget {cfg.max_minutes:g} min / {cfg.max_rounds} rounds, {device}"
+    )
+    t0 = time.perf_counter()
+
+    def on_round(rr, last):
+        left = max(0.0, cfg.max_minutes - (time.perf_counter() - t0) / 60)
+        losses = " ".join(f"{k}={v:.3g}" for k, v in last.items() if k not in ("phase", "Lz", "LK"))
+        say(
+            f"round {len(tr_rounds) + 1}: iteration {rr.iteration}, phase {last.get('phase')}, losses {losses}; "
+            f"L_z {rr.Lz:.3g}, L_K {rr.LK:.3g}; {100 * rr.fraction_passing:.3f}% of (cell, input) pairs pass, "
+            f"{rr.c3_failed:,} fail, {rr.c2_failed} initial cells fail; {left:.1f} min left"
+        )
+        tr_rounds.append(rr)
+
+    tr_rounds: list = []
+    tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt)
+    minutes = (time.perf_counter() - t0) / 60
+    model_path, manifest_path = export(tr, pair, out, minutes)
+    best = tr.history[tr.best[3]] if tr.best else None
+    state = (
+        "the in-process checks passed"
+        if best and best.passed
+        else "the in-process checks did not pass (exported the best attempt)"
+    )
+    say(f"trained in {minutes:.1f} min; {state}. Wrote {model_path} and {manifest_path}")
+    say(f"verdicts come from the certifier: nsr-certify {model_path} {manifest_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    main()

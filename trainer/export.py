@@ -1,0 +1,54 @@
+"""Export the trained networks as a certificate (model.onnx + manifest.json) for nsr-certify."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from cases.system import Pair
+from certifier.bounds import lipschitz_bounds
+from formats.certificate import write_certificate
+from formats.manifest import Grid
+from trainer.train import Trainer
+
+
+def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tuple[Path, Path]:
+    cfg = tr.cfg
+    z, k = tr.exported()
+    zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
+    last = tr.history[tr.best[3]] if tr.best else None
+    return write_certificate(
+        out_dir,
+        pair,
+        z,
+        k,
+        epsilon=cfg.epsilon,
+        delta=cfg.delta,
+        grid=Grid(cfg.state_step, cfg.input_step, cfg.initial_step, witness_step=cfg.initial_step),
+        training={
+            "eta": cfg.eta,
+            "gamma": cfg.gamma,
+            "seed": cfg.seed,
+            "iterations": tr.iteration,
+            "rounds": len(tr.history),
+            "minutes": round(minutes, 2),
+            "algorithm": "alternating V/K (paper Algorithm 1) with counterexample-guided rounds",
+            "config": cfg.to_json(),
+            "best_round": None
+            if last is None
+            else {
+                "iteration": last.iteration,
+                "c2_failed_cells": last.c2_failed,
+                "c3_failed_pairs": last.c3_failed,
+            },
+        },
+        claims={
+            "L_z": float(tr.z.lipschitz_bound().detach()),
+            "L_V": float(tr.z.lipschitz_bound().detach()) / 4,
+            "L_K": float(tr.k.lipschitz_bound().detach()),
+            "L_z_float32": zb.used,
+            "L_K_float32": kb.used,
+        },
+        extra_provenance={"torch": torch.__version__},
+    )

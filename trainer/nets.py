@@ -1,0 +1,121 @@
+"""The trainer's networks: ReLU MLPs for z and K, with a linear skip path, exported as exact ReLU chains.
+
+A network here is ``out = A v + c + W_L relu(... relu(W_1 n(v) + b_1) ...)`` with ``n(v)`` an input
+normalisation onto [-1, 1] (folded into W_1 on export). The skip path keeps the Lipschitz bound tight
+for maps that are mostly linear, like an interface that cancels a mismatch. On export it becomes
+ReLU units ``relu(v + M)`` carried through every layer with identity weights, exact wherever
+``v + M > 0``, i.e. on the boxes (M is set from them), so the exported chain computes the same
+function on every point the certifier evaluates and uses only Gemm, Relu and the clamp.
+
+``lipschitz_bound`` is bound (b) of the spec on the exported chain, computed in torch so it can be
+penalised; a test checks it equals the certifier's NumPy bound.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from formats.network import Affine, Clamp, Network, Relu
+
+
+class Net(nn.Module):
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden: list[int],
+        low: np.ndarray,
+        high: np.ndarray,
+        skip: bool = True,
+        clamp: tuple[np.ndarray, np.ndarray] | None = None,
+        inputs: tuple[str, ...] = (),
+    ) -> None:
+        super().__init__()
+        centre = (np.asarray(low) + np.asarray(high)) / 2
+        half = np.maximum((np.asarray(high) - np.asarray(low)) / 2, 1e-9)
+        self.register_buffer("centre", torch.tensor(centre, dtype=torch.float64))
+        self.register_buffer("inv_half", torch.tensor(1.0 / half, dtype=torch.float64))
+        # The skip bias M: v + M > 0 on the boxes (with room for successor points slightly outside).
+        self.skip_bias = float(np.max(np.abs(np.concatenate([low, high])))) * 2 + 1.0
+        sizes = [in_dim, *hidden, out_dim]
+        self.layers = nn.ModuleList(nn.Linear(a, b, dtype=torch.float64) for a, b in zip(sizes[:-1], sizes[1:]))
+        with torch.no_grad():
+            self.layers[-1].weight.mul_(0.1)
+            self.layers[-1].bias.zero_()
+        self.skip = nn.Linear(in_dim, out_dim, dtype=torch.float64) if skip else None
+        if self.skip is not None:
+            with torch.no_grad():
+                self.skip.weight.zero_()
+                self.skip.bias.zero_()
+        self.clamp = None if clamp is None else tuple(torch.tensor(c, dtype=torch.float64) for c in clamp)
+        self.inputs = inputs
+
+    def forward(self, v: torch.Tensor, clamp: bool = True) -> torch.Tensor:
+        h = (v - self.centre) * self.inv_half
+        for i, layer in enumerate(self.layers):
+            h = layer(h)
+            if i < len(self.layers) - 1:
+                h = torch.relu(h)
+        if self.skip is not None:
+            h = h + self.skip(v)
+        if clamp and self.clamp is not None:
+            h = torch.minimum(torch.maximum(h, self.clamp[0]), self.clamp[1])
+        return h
+
+    def folded(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The MLP's (W, b) with the input normalisation folded into the first layer."""
+        out = []
+        for i, layer in enumerate(self.layers):
+            W, b = layer.weight, layer.bias
+            if i == 0:
+                b = b - W @ (self.centre * self.inv_half)
+                W = W * self.inv_half[None, :]
+            out.append((W, b))
+        return out
+
+    def lipschitz_bound(self) -> torch.Tensor:
+        """Bound (b), || |W_L| ... |W_1| + |A| ||_inf, of the exported chain (differentiable)."""
+        mats = [W for W, _ in self.folded()]
+        P = mats[0].abs()
+        for W in mats[1:]:
+            P = W.abs() @ P
+        if self.skip is not None:
+            P = P + self.skip.weight.abs()
+        return P.sum(dim=1).max()
+
+    def export(self) -> Network:
+        """The exact ReLU chain (Gemm/Relu/clamp) computing this network on the boxes."""
+        with torch.no_grad():
+            mats = [(W.detach().numpy().copy(), b.detach().numpy().copy()) for W, b in self.folded()]
+            d = mats[0][0].shape[1]
+            M = self.skip_bias
+            layers = []
+            n_layers = len(mats)
+            for i, (W, b) in enumerate(mats):
+                last = i == n_layers - 1
+                if self.skip is None:
+                    layers.append(Affine(W, b))
+                    if not last:
+                        layers.append(Relu())
+                    continue
+                A = self.skip.weight.detach().numpy()
+                c = self.skip.bias.detach().numpy()
+                if last:
+                    # out = W h + b + A (s - M) + c, where s = v + M is carried alongside h
+                    Wf = np.concatenate([W, A], axis=1)
+                    layers.append(Affine(Wf, b + c - A @ np.full(d, M)))
+                    continue
+                prev = mats[i - 1][0].shape[0] if i > 0 else None
+                if i == 0:
+                    Wf = np.concatenate([W, np.eye(d)], axis=0)
+                    bf = np.concatenate([b, np.full(d, M)])
+                else:
+                    Wf = np.block([[W, np.zeros((W.shape[0], d))], [np.zeros((d, prev)), np.eye(d)]])
+                    bf = np.concatenate([b, np.zeros(d)])
+                layers.append(Affine(Wf, bf))
+                layers.append(Relu())
+            if self.clamp is not None:
+                layers.append(Clamp(self.clamp[0].numpy().copy(), self.clamp[1].numpy().copy()))
+            return Network(inputs=self.inputs, layers=tuple(layers))

@@ -1,0 +1,323 @@
+"""Training V (as its logit z) and K: the paper's Algorithm 1 aimed at the repaired checks.
+
+* Algorithm 1: the two networks are trained in alternation, ``period`` iterations each.
+* Losses (on the logit z, margins from eta and gamma), each a hinge on one condition of the spec:
+  - V: witnesses related to the whole initial cell (l1, C2); cells whose one-step error is below
+    eps - gamma get z above the margin (l2, the paper's n_cond2, kept as a training target); cells whose
+    error is above get z below the out threshold (l4, n_cond3); successors of cells that are not out
+    get z above L_z max(rho, rho_hat) plus the margin (l3, check (d)).
+  - K: the successor box inside X (b), successor outputs eps-close with the radii (c), successors in
+    R (d), and the paper's output-matching term. The radii rho, rho_hat are computed from the torch
+    Lipschitz bounds, so every hinge also pushes L_K and L_z down where they cost a check.
+* Counterexample-guided rounds: every ``round_every`` iterations the certifier's own check code runs
+  in-process on the exported (float32-rounded) networks; failing (cell, input) pairs join the training
+  data. Training stops at an in-process PASS or at the budget; the best attempt is kept. Verdicts come
+  from nsr-certify alone: the manifest never claims one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cases.system import Pair
+from certifier.bounds import lipschitz_bounds
+from certifier.checks import Problem, check_c2, step_block
+from certifier.cover import AxisGrid, TCover, witnesses
+from formats.network import Affine, Clamp, Network, Relu
+from trainer.config import TrainConfig
+from trainer.nets import Net
+
+MAX_CELLS_IN_MEMORY = 3_000_000
+
+
+@dataclass
+class RoundResult:
+    iteration: int
+    seconds: float
+    passed: bool
+    c2_failed: int
+    c3_failed: int
+    c3_pairs: int
+    slack_ok: bool
+    Lz: float
+    LK: float
+    failures: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
+
+    @property
+    def score(self) -> tuple:
+        return (not self.passed, not self.slack_ok, self.c2_failed, self.c3_failed)
+
+    @property
+    def fraction_passing(self) -> float:
+        return 1.0 - self.c3_failed / max(self.c3_pairs, 1)
+
+
+def float32_network(net: Network) -> Network:
+    """The network as the certifier will read it: weights rounded to float32."""
+    layers = []
+    for layer in net.layers:
+        if isinstance(layer, Affine):
+            layers.append(
+                Affine(layer.W.astype(np.float32).astype(np.float64), layer.b.astype(np.float32).astype(np.float64))
+            )
+        elif isinstance(layer, Clamp):
+            layers.append(
+                Clamp(layer.low.astype(np.float32).astype(np.float64), layer.high.astype(np.float32).astype(np.float64))
+            )
+        else:
+            layers.append(Relu())
+    return Network(net.inputs, tuple(layers))
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, pair: Pair) -> None:
+        self.cfg, self.pair = cfg, pair
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        t, s = pair.target, pair.source
+        self.t, self.s = t, s
+        zlo, zhi = np.r_[t.states.low, s.states.low], np.r_[t.states.high, s.states.high]
+        klo, khi = np.r_[zlo, s.inputs.low], np.r_[zhi, s.inputs.high]
+        self.z = Net(t.n + s.n, 1, cfg.z_hidden, zlo, zhi, skip=cfg.skip, inputs=("x", "x_hat"))
+        with torch.no_grad():
+            self.z.layers[-1].bias.fill_(1.0)  # start with every cell in the relation
+        self.k = Net(
+            t.n + s.n + s.m,
+            t.m,
+            cfg.k_hidden,
+            klo,
+            khi,
+            skip=cfg.skip,
+            clamp=(t.inputs.low, t.inputs.high),
+            inputs=("x", "x_hat", "u_hat"),
+        )
+        self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
+        self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
+        self.tcover = TCover(t, s, cfg.state_step, cfg.epsilon)
+        if self.tcover.candidates > MAX_CELLS_IN_MEMORY * 4:
+            raise ValueError(
+                f"the T-cover has {self.tcover.candidates:,} candidate cells; use a coarser --state-step for training"
+            )
+        parts = [self.tcover.cells(a, b) for a, b in self.tcover.blocks(65536)]
+        self.cx = np.concatenate([p[1] for p in parts])
+        self.cxh = np.concatenate([p[2] for p in parts])
+        self.ugrid = AxisGrid.over(s.inputs, cfg.input_step)
+        self.uc = self.ugrid.all_centres()
+        self.s0 = AxisGrid.over(s.initial, cfg.initial_step)
+        self.s0c = self.s0.all_centres()
+        self.w = witnesses(t.initial, cfg.initial_step, None)
+        # For each initial cell the witness whose output is nearest (the one C2 will most likely use).
+        hw, hc = t.output(self.w, np), s.output(self.s0c, np)
+        best = [int(np.argmin(np.max(np.abs(hw - hc[i]), axis=1))) for i in range(len(hc))]
+        self.w_best = self.w[best]
+        self.r, self.rho_j, self.r0 = self.tcover.r, self.ugrid.radius, self.s0.radius
+        self.ce = np.zeros((0, t.n + s.n + s.m))
+        self.iteration = 0
+        self.history: list[RoundResult] = []
+        self.best: tuple | None = None  # (score, z state, k state, round)
+
+    # ------------------------------------------------------------------------------ losses
+
+    def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        B = self.cfg.batch
+        nce = min(len(self.ce), B // 2)
+        i = self.rng.integers(0, len(self.cx), B - nce)
+        j = self.rng.integers(0, len(self.uc), B - nce)
+        x, xh, uh = self.cx[i], self.cxh[i], self.uc[j]
+        if nce:
+            c = self.ce[self.rng.integers(0, len(self.ce), nce)]
+            n, nh = self.t.n, self.s.n
+            x, xh, uh = np.r_[x, c[:, :n]], np.r_[xh, c[:, n : n + nh]], np.r_[uh, c[:, n + nh :]]
+        return torch.tensor(x), torch.tensor(xh), torch.tensor(uh)
+
+    def losses(self) -> dict[str, torch.Tensor]:
+        cfg, t, s = self.cfg, self.t, self.s
+        x, xh, uh = self._batch()
+        Lz, LK = self.z.lipschitz_bound(), self.k.lipschitz_bound()
+        r, rj, dl, eps = self.r, self.rho_j, cfg.delta, cfg.epsilon
+        kappa = LK * max(r, rj)
+        rho = t.lipschitz.x * r + t.lipschitz.u * kappa
+        rhoh = s.lipschitz.x * r + s.lipschitz.u * rj
+        m_z = max(4 * cfg.eta, 0.05)
+        zc = self.z(torch.cat([x, xh], 1))[:, 0]
+        u = self.k(torch.cat([x, xh, uh], 1))
+        y = t.step(x, u, torch)
+        yh = s.step(xh, uh, torch)
+        lo, hi = torch.tensor(s.states.low), torch.tensor(s.states.high)
+        exempt = ((yh + float(rhoh) + dl < lo) | (yh - float(rhoh) - dl > hi)).any(dim=1)
+        err = (t.output(y, torch) - s.output(yh, torch)).abs().max(dim=1).values
+        room = torch.minimum(y - torch.tensor(t.states.low), torch.tensor(t.states.high) - y).min(dim=1).values
+        zy = self.z(torch.cat([y, yh], 1))[:, 0]
+        active = ((zc + Lz * r) >= -dl).detach() & ~exempt
+        good = (err < eps - cfg.gamma).detach() | exempt
+        w = active.double()
+        nact = w.sum().clamp(min=1.0)
+        l_b = (torch.relu(rho + dl + 0.1 * r - room) * w).sum() / nact
+        l_c = (torch.relu(err + t.lipschitz.h * rho + s.lipschitz.h * rhoh - (eps - dl) + 0.1 * eps) * w).sum() / nact
+        l_d = (torch.relu(m_z / 2 + Lz * torch.maximum(rho, torch.as_tensor(rhoh)) + dl - zy) * w).sum() / nact
+        l_match = ((err**2) * w).sum() / nact / eps**2
+        l_2 = torch.relu(m_z - zc)[good].mean() if good.any() else zc.sum() * 0
+        l_4 = torch.relu(m_z + Lz * r + dl + zc)[~good].mean() if (~good).any() else zc.sum() * 0
+        zw = self.z(torch.cat([torch.tensor(self.w_best), torch.tensor(self.s0c)], 1))[:, 0]
+        l_1 = torch.relu(m_z + Lz * self.r0 + dl - zw).mean()
+        return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, "Lz": Lz, "LK": LK}
+
+    def train_steps(self, count: int) -> dict[str, float]:
+        last = {}
+        for _ in range(count):
+            phase_v = (self.iteration // self.cfg.period) % 2 == 1
+            L = self.losses()
+            if phase_v:
+                loss = L["init"] + L["in"] + L["out"] + L["d"] + 1e-4 * L["Lz"]
+                opt = self.opt_z
+            else:
+                loss = 10 * L["c"] + 10 * L["b"] + L["d"] + 0.1 * L["match"] + 1e-4 * L["LK"]
+                opt = self.opt_k
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            self.iteration += 1
+            last = {k: float(v.detach()) for k, v in L.items()} | {"phase": "V" if phase_v else "K"}
+        return last
+
+    # ------------------------------------------------------------------------------ rounds
+
+    def exported(self) -> tuple[Network, Network]:
+        return float32_network(self.z.export()), float32_network(self.k.export())
+
+    def certify_round(self, collect: int = 5000) -> RoundResult:
+        t0 = time.perf_counter()
+        z, k = self.exported()
+        zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
+        cfg, t, s = self.cfg, self.t, self.s
+        slack = t.lipschitz.h * t.lipschitz.x * self.r + s.lipschitz.h * (
+            s.lipschitz.x * self.r + s.lipschitz.u * self.rho_j
+        )
+        p = Problem(
+            t,
+            s,
+            z,
+            k,
+            zb.used,
+            kb.used,
+            cfg.epsilon,
+            cfg.delta,
+            self.tcover,
+            self.ugrid,
+            self.uc,
+            self.rho_j,
+            self.s0,
+            self.r0,
+            self.w,
+        )
+        c2 = check_c2(p, cfg.chunk_size)
+        failed, pairs, fails = 0, 0, []
+        for a, b in self.tcover.blocks(cfg.chunk_size):
+            res = step_block(p, a, b, cfg.chunk_size, collect=collect)
+            st = res["stats"]
+            failed += max(st["b_domain_failed"], st["c_output_failed"], st["d_relation_failed"])
+            pairs += st["pairs"] - st["exempt"]
+            fails.extend(res["failures"])
+        F = np.concatenate(fails) if fails else np.zeros((0, t.n + s.n + s.m))
+        if len(F) > collect:
+            F = F[self.rng.choice(len(F), collect, replace=False)]
+        c2f = int(c2.counts["failed"])
+        rr = RoundResult(
+            self.iteration,
+            time.perf_counter() - t0,
+            c2f == 0 and failed == 0 and slack < cfg.epsilon,
+            c2f,
+            failed,
+            pairs,
+            slack < cfg.epsilon,
+            zb.used,
+            kb.used,
+            F,
+        )
+        self.history.append(rr)
+        if len(F):
+            self.ce = np.concatenate([self.ce, F])[-cfg.counterexamples :]
+        if self.best is None or rr.score < self.best[0]:
+            self.best = (
+                rr.score,
+                {k: v.clone() for k, v in self.z.state_dict().items()},
+                {k: v.clone() for k, v in self.k.state_dict().items()},
+                len(self.history) - 1,
+            )
+        return rr
+
+    def restore_best(self) -> RoundResult | None:
+        if self.best is None:
+            return None
+        self.z.load_state_dict(self.best[1])
+        self.k.load_state_dict(self.best[2])
+        return self.history[self.best[3]]
+
+    # ------------------------------------------------------------------------------ checkpoints
+
+    def save(self, path: Path) -> None:
+        state = {
+            "config": self.cfg.to_json(),
+            "z": self.z.state_dict(),
+            "k": self.k.state_dict(),
+            "opt_z": self.opt_z.state_dict(),
+            "opt_k": self.opt_k.state_dict(),
+            "iteration": self.iteration,
+            "ce": self.ce,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "history": [dataclasses.replace(h, failures=np.zeros((0, 0))) for h in self.history],
+            "best": self.best,
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+
+    def load(self, path: Path) -> None:
+        state = torch.load(path, weights_only=False)
+        self.z.load_state_dict(state["z"])
+        self.k.load_state_dict(state["k"])
+        self.opt_z.load_state_dict(state["opt_z"])
+        self.opt_k.load_state_dict(state["opt_k"])
+        self.iteration = state["iteration"]
+        self.ce = state["ce"]
+        self.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        self.history = state["history"]
+        self.best = state["best"]
+
+
+def train(
+    cfg: TrainConfig,
+    pair: Pair,
+    on_round: Callable[[RoundResult, dict], None] | None = None,
+    resume: Path | None = None,
+    checkpoint: Path | None = None,
+) -> Trainer:
+    """Run rounds until an in-process PASS, ``max_rounds`` or ``max_minutes``; keep the best attempt."""
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    tr = Trainer(cfg, pair)
+    if resume is not None:
+        tr.load(resume)
+    t0 = time.perf_counter()
+    rounds = len(tr.history)
+    while True:
+        last = tr.train_steps(cfg.round_every)
+        rr = tr.certify_round()
+        rounds += 1
+        if checkpoint is not None:
+            tr.save(checkpoint)
+        if on_round:
+            on_round(rr, last)
+        elapsed = (time.perf_counter() - t0) / 60
+        if rr.passed or rounds >= cfg.max_rounds or elapsed >= cfg.max_minutes:
+            break
+    tr.restore_best()
+    return tr
