@@ -139,7 +139,7 @@ def _run(
     if junit_path:
         write_junit(junit_path, report)
     lines = summary_lines(report)
-    for line in lines if not quiet else lines[-1:]:
+    for line in lines if not quiet else [ln for ln in lines if ln.startswith("verdict")]:
         style = None
         if line.startswith("verdict"):
             style = "bold green" if report["verdict"] == "PASS" else "bold red"
