@@ -36,11 +36,14 @@ def test_hand_written_linear_certificate_passes(linear_cert):
     assert all(v >= 0 for v in c3.margins.values())
 
 
-def test_shipped_example_passes():
+@pytest.mark.parametrize("name", ["linear", "demo"])
+def test_shipped_examples_pass(name):
+    """The shipped certificates stay valid (they pin the case files' hashes: rebuild after edits)."""
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1] / "examples" / "linear"
-    assert certify(root / "model.onnx", root / "manifest.json").passed
+    root = Path(__file__).resolve().parents[1] / "examples" / name
+    out = certify(root / "model.onnx", root / "manifest.json")
+    assert out.passed, [c.reasons for c in out.checks]
 
 
 @pytest.mark.parametrize(
