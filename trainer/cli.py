@@ -123,7 +123,7 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
         tr_rounds.append(rr)
 
     tr_rounds: list = []
-    tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt)
+    tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say)
     minutes = (time.perf_counter() - t0) / 60
     model_path, manifest_path = export(tr, pair, out, minutes)
     best = tr.history[tr.best[3]] if tr.best else None

@@ -34,7 +34,8 @@ from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import TrainConfig
 from trainer.nets import Net
 
-MAX_CELLS_IN_MEMORY = 3_000_000
+MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
+MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
 
 
 @dataclass
@@ -101,15 +102,33 @@ class Trainer:
         self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
         self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
         self.tcover = TCover(t, s, cfg.state_step, cfg.epsilon)
-        if self.tcover.candidates > MAX_CELLS_IN_MEMORY * 4:
-            raise ValueError(
-                f"the T-cover has {self.tcover.candidates:,} candidate cells; use a coarser --state-step for training"
-            )
-        parts = [self.tcover.cells(a, b) for a, b in self.tcover.blocks(65536)]
+        blocks = self.tcover.blocks(65536)
+        order = (
+            self.rng.permutation(len(blocks)) if self.tcover.candidates > MAX_TRAIN_CELLS else np.arange(len(blocks))
+        )
+        parts, held = [], 0
+        for bi in order:
+            part = self.tcover.cells(*blocks[bi])
+            parts.append(part)
+            held += len(part[1])
+            if held >= MAX_TRAIN_CELLS:
+                break
+        self.cover_sampled = held < self.tcover.candidates and len(parts) < len(blocks)
         self.cx = np.concatenate([p[1] for p in parts])
         self.cxh = np.concatenate([p[2] for p in parts])
+        if len(self.cx) == 0:
+            raise ValueError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
         self.ugrid = AxisGrid.over(s.inputs, cfg.input_step)
         self.uc = self.ugrid.all_centres()
+        all_blocks = self.tcover.blocks(cfg.chunk_size)
+        per_block = max(1, self.tcover.candidates // max(len(all_blocks), 1)) * len(self.uc)
+        limit = max(1, MAX_ROUND_PAIRS // per_block)
+        self.round_blocks = (
+            all_blocks
+            if len(all_blocks) <= limit
+            else [all_blocks[i] for i in sorted(self.rng.choice(len(all_blocks), limit, replace=False))]
+        )
+        self.round_complete = len(self.round_blocks) == len(all_blocks)
         self.s0 = AxisGrid.over(s.initial, cfg.initial_step)
         self.s0c = self.s0.all_centres()
         self.w = witnesses(t.initial, cfg.initial_step, None)
@@ -219,7 +238,7 @@ class Trainer:
         )
         c2 = check_c2(p, cfg.chunk_size)
         failed, pairs, fails = 0, 0, []
-        for a, b in self.tcover.blocks(cfg.chunk_size):
+        for a, b in self.round_blocks:
             res = step_block(p, a, b, cfg.chunk_size, collect=collect)
             st = res["stats"]
             failed += max(st["b_domain_failed"], st["c_output_failed"], st["d_relation_failed"])
@@ -300,14 +319,22 @@ def train(
     on_round: Callable[[RoundResult, dict], None] | None = None,
     resume: Path | None = None,
     checkpoint: Path | None = None,
+    say: Callable[[str], None] = lambda s: None,
 ) -> Trainer:
     """Run rounds until an in-process PASS, ``max_rounds`` or ``max_minutes``; keep the best attempt."""
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     tr = Trainer(cfg, pair)
+    say(
+        f"T-cover: {tr.tcover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
+        + (" (a sample of the cover)" if tr.cover_sampled else "")
+        + f"; {len(tr.uc):,} input cells"
+    )
+    if not tr.round_complete:
+        say(f"in-process rounds check {len(tr.round_blocks):,} sampled blocks of the cover (they can never report a PASS)")
     if resume is not None:
         tr.load(resume)
     t0 = time.perf_counter()
     rounds = len(tr.history)
+    start_rounds = rounds
     while True:
         last = tr.train_steps(cfg.round_every)
         rr = tr.certify_round()
@@ -317,7 +344,9 @@ def train(
         if on_round:
             on_round(rr, last)
         elapsed = (time.perf_counter() - t0) / 60
-        if rr.passed or rounds >= cfg.max_rounds or elapsed >= cfg.max_minutes:
+        per_round = elapsed / max(rounds - start_rounds, 1)
+        # Stop at a PASS, at the round limit, or when another round would overrun the budget.
+        if rr.passed or rounds >= cfg.max_rounds or elapsed + per_round > cfg.max_minutes:
             break
     tr.restore_best()
     return tr
