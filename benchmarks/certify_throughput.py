@@ -88,8 +88,17 @@ def main() -> None:
     print(f"chunk size {args.chunk_size}; best of {args.repeat}; end-to-end = the whole nsr-certify run (C0-C3,")
     print("worker start-up included) divided by the C3 (cell, input) pairs; K rows/s = the K forward pass alone,")
     print("the same rows per call, each library with its default threads")
-    hdr = ("certificate", "pairs", "verdict", "end-to-end pairs/s (1 worker)", f"end-to-end pairs/s ({os.cpu_count()} workers)",
-           "K rows/s numpy f64", "K rows/s onnxruntime f32", "ort/numpy", "numpy K GFLOP/s / f64 peak")
+    hdr = (
+        "certificate",
+        "pairs",
+        "verdict",
+        "end-to-end pairs/s (1 worker)",
+        f"end-to-end pairs/s ({os.cpu_count()} workers)",
+        "K rows/s numpy f64",
+        "K rows/s onnxruntime f32",
+        "ort/numpy",
+        "numpy K GFLOP/s / f64 peak",
+    )
     rows = []
     for name in ("linear", "demo"):
         folder = ROOT / "examples" / name
@@ -97,10 +106,19 @@ def main() -> None:
             continue
         r = bench(name, folder, args.chunk_size, args.repeat)
         gf = r["k_numpy_rows_per_s"] * r["k_flops_per_row"] / 1e9
-        rows.append((name, f"{r['pairs']:,}", r["verdict"], f"{r['pairs_per_s_w1']:,.0f}",
-                     f"{r[f'pairs_per_s_w{os.cpu_count()}']:,.0f}", f"{r['k_numpy_rows_per_s']:,.0f}",
-                     f"{r['k_ort_rows_per_s']:,.0f}", f"{r['k_ort_rows_per_s'] / r['k_numpy_rows_per_s']:.2f}",
-                     f"{gf / p64:.3f}"))
+        rows.append(
+            (
+                name,
+                f"{r['pairs']:,}",
+                r["verdict"],
+                f"{r['pairs_per_s_w1']:,.0f}",
+                f"{r[f'pairs_per_s_w{os.cpu_count()}']:,.0f}",
+                f"{r['k_numpy_rows_per_s']:,.0f}",
+                f"{r['k_ort_rows_per_s']:,.0f}",
+                f"{r['k_ort_rows_per_s'] / r['k_numpy_rows_per_s']:.2f}",
+                f"{gf / p64:.3f}",
+            )
+        )
     print("| " + " | ".join(hdr) + " |")
     print("|" + "---|" * len(hdr))
     for row in rows:

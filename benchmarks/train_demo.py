@@ -31,8 +31,9 @@ def main() -> None:
         t = time.perf_counter()
         subprocess.run([bindir / "nsr-train", "--out", str(out), "--seed", str(seed), "-q"], check=True)
         wall = time.perf_counter() - t
-        rc = subprocess.run([bindir / "nsr-certify", out / "model.onnx", out / "manifest.json", "-q"],
-                            capture_output=True).returncode
+        rc = subprocess.run(
+            [bindir / "nsr-certify", out / "model.onnx", out / "manifest.json", "-q"], capture_output=True
+        ).returncode
         passed += rc == 0
         print(f"| {seed} | {wall:.1f} | {rc} | {'PASS' if rc == 0 else 'FAIL'} |")
     print(f"{passed} of {len(args.seeds)} seeds certified")

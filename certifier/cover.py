@@ -37,7 +37,7 @@ class AxisGrid:
 
     @property
     def size(self) -> int:
-        return int(np.prod(self.counts))
+        return math.prod(int(c) for c in self.counts)  # Python ints: no overflow on huge grids
 
     @property
     def radius(self) -> float:
@@ -76,8 +76,8 @@ class TCover:
             self.out_t, self.out_s, self.widths = [], [], []
             self.free = list(range(self.n + self.nh))
         self.base_counts = tuple(int(self.grid.counts[d]) for d in self.free)
-        self.base_size = int(np.prod(self.base_counts)) if self.base_counts else 1
-        self.per_base = int(np.prod(self.widths)) if self.widths else 1
+        self.base_size = math.prod(self.base_counts)
+        self.per_base = math.prod(self.widths)
 
     @property
     def candidates(self) -> int:
@@ -85,6 +85,8 @@ class TCover:
         return self.base_size * self.per_base
 
     def blocks(self, chunk: int) -> list[tuple[int, int]]:
+        if self.base_size >= 2**62:
+            raise OverflowError(f"the cover has {self.candidates:.3g} candidate cells: too many to enumerate")
         per = max(1, chunk // self.per_base)
         return [(s, min(s + per, self.base_size)) for s in range(0, self.base_size, per)]
 

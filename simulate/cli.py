@@ -22,9 +22,17 @@ from rich.console import Console
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
 @click.option("--runs", type=click.IntRange(min=1), default=100, show_default=True)
 @click.option("--steps", type=click.IntRange(min=1), default=200, show_default=True)
-@click.option("--inputs", "mode", type=click.Choice(["controller", "random", "adversarial"]), default="controller", show_default=True)
+@click.option(
+    "--inputs",
+    "mode",
+    type=click.Choice(["controller", "random", "adversarial"]),
+    default="controller",
+    show_default=True,
+)
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--keep", type=click.IntRange(min=1), default=20, show_default=True, help="Runs whose traces are saved and plotted.")
+@click.option(
+    "--keep", type=click.IntRange(min=1), default=20, show_default=True, help="Runs whose traces are saved and plotted."
+)
 @click.option("--no-plot", is_flag=True, help="Skip the figures (they need the plot extra).")
 @click.option("--debug", is_flag=True)
 def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug):
@@ -66,7 +74,9 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     summary["model_sha256"] = loaded.model_sha256
     tmp = out / ".traces.npz.tmp.npz"
-    np.savez_compressed(tmp, y=res.y, y_hat=res.yh, error=res.err, max_error_per_step=res.max_err_per_step, exits=res.exits)
+    np.savez_compressed(
+        tmp, y=res.y, y_hat=res.yh, error=res.err, max_error_per_step=res.max_err_per_step, exits=res.exits
+    )
     tmp.replace(out / "traces.npz")
     figs = []
     if not no_plot:
@@ -75,7 +85,9 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
 
             figs = [str(p) for p in figures(res, eps, out, loaded.pair.target.state_names)]
         except ImportError:
-            console.print("nsr-simulate: matplotlib is not installed (pip install 'nsr[plot]'): no figures", markup=False)
+            console.print(
+                "nsr-simulate: matplotlib is not installed (pip install 'nsr[plot]'): no figures", markup=False
+            )
     summary["figures"] = figs
     write_json_atomic(out / "summary.json", summary)
     console.print(

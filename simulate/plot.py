@@ -21,7 +21,9 @@ def figures(res, epsilon: float, out: Path, names: tuple[str, ...]) -> list[Path
         y, yh = res.y[i], res.yh[i]
         if y.shape[1] >= 2:
             ax.plot(y[:, 0], y[:, 1], color="tab:blue", lw=0.8, alpha=0.7, label="target" if i == 0 else None)
-            ax.plot(yh[:, 0], yh[:, 1], color="tab:orange", lw=0.8, ls="--", alpha=0.7, label="source" if i == 0 else None)
+            ax.plot(
+                yh[:, 0], yh[:, 1], color="tab:orange", lw=0.8, ls="--", alpha=0.7, label="source" if i == 0 else None
+            )
         else:
             ax.plot(t, y[:, 0], color="tab:blue", lw=0.8, alpha=0.7, label="target" if i == 0 else None)
             ax.plot(t, yh[:, 0], color="tab:orange", lw=0.8, ls="--", alpha=0.7, label="source" if i == 0 else None)

@@ -107,8 +107,9 @@ def initial_witnesses(loaded: Loaded, xh0: np.ndarray) -> np.ndarray:
     return W[best[inverse.reshape(-1)]]
 
 
-def simulate(loaded: Loaded, runs: int, steps: int, mode: str, seed: int = 0, keep: int = 20,
-             candidates: int = 16, progress=None) -> Runs:
+def simulate(
+    loaded: Loaded, runs: int, steps: int, mode: str, seed: int = 0, keep: int = 20, candidates: int = 16, progress=None
+) -> Runs:
     """Run ``runs`` closed loops for ``steps`` steps, vectorised over runs."""
     if mode not in INPUT_MODES:
         raise ValueError(f"--inputs must be one of {', '.join(INPUT_MODES)}")
@@ -145,8 +146,17 @@ def simulate(loaded: Loaded, runs: int, steps: int, mode: str, seed: int = 0, ke
         bad = e > eps
         nonlocal_count[0] += int(bad.sum())
         for j in np.nonzero(bad)[0][: max(0, 50 - len(violations))]:
-            violations.append({"run": int(ids[j]), "step": t, "error": float(e[j]), "seed": seed, "inputs": mode,
-                               "x0": x0[ids[j]].tolist(), "x_hat0": xh0[ids[j]].tolist()})
+            violations.append(
+                {
+                    "run": int(ids[j]),
+                    "step": t,
+                    "error": float(e[j]),
+                    "seed": seed,
+                    "inputs": mode,
+                    "x0": x0[ids[j]].tolist(),
+                    "x_hat0": xh0[ids[j]].tolist(),
+                }
+            )
         k_ = ids < keep
         Y[ids[k_], t] = target.output(xs[k_], np)
         YH[ids[k_], t] = source.output(xhs[k_], np)
@@ -190,5 +200,21 @@ def simulate(loaded: Loaded, runs: int, steps: int, mode: str, seed: int = 0, ke
         record(t + 1, ids[inside], xn[inside], xhn[inside])
         if progress:
             progress(t + 1, steps, int(alive.sum()))
-    return Runs(mode, runs, steps, seed, worst[0], worst[1], worst[2], exits, violations, nonlocal_count[0], Y, YH, E, max_err,
-                k_seconds_per_step=k_time_steps / max(steps, 1), k_rows=runs)
+    return Runs(
+        mode,
+        runs,
+        steps,
+        seed,
+        worst[0],
+        worst[1],
+        worst[2],
+        exits,
+        violations,
+        nonlocal_count[0],
+        Y,
+        YH,
+        E,
+        max_err,
+        k_seconds_per_step=k_time_steps / max(steps, 1),
+        k_rows=runs,
+    )

@@ -306,3 +306,16 @@ def test_cli_refuses_above_max_pairs(linear_cert):
 
 def test_cli_usage_error_exits_2():
     assert CliRunner().invoke(main, []).exit_code == 2
+
+
+def test_cover_sizes_do_not_overflow_and_huge_grids_are_refused():
+    """The paper's vehicle grid has ~5e21 cells: counted exactly (no int64 wrap-around, which would
+    make the cost check pass), and refused by --max-pairs."""
+    import cases
+    from certifier.cover import TCover
+
+    pair = cases.load("vehicle")
+    tc = TCover(pair.target, pair.source, 0.002, 0.02)
+    assert tc.candidates > 10**21
+    with pytest.raises(OverflowError):
+        tc.blocks(16384)

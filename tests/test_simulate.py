@@ -20,8 +20,21 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.parametrize("name", ["linear", "demo"])
 def test_certified_examples_show_no_violation_under_adversarial_inputs(tmp_path, name):
     ex = ROOT / "examples" / name
-    res = CliRunner().invoke(main, [str(ex / "model.onnx"), str(ex / "manifest.json"), "--out", str(tmp_path),
-                                    "--runs", "300", "--steps", "150", "--inputs", "adversarial"])
+    res = CliRunner().invoke(
+        main,
+        [
+            str(ex / "model.onnx"),
+            str(ex / "manifest.json"),
+            "--out",
+            str(tmp_path),
+            "--runs",
+            "300",
+            "--steps",
+            "150",
+            "--inputs",
+            "adversarial",
+        ],
+    )
     assert res.exit_code == 0, res.output
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["violations"] == 0 and summary["runs"] == 300
@@ -35,8 +48,22 @@ def test_certified_examples_show_no_violation_under_adversarial_inputs(tmp_path,
 @pytest.mark.parametrize("mode", ["controller", "random"])
 def test_other_input_modes_run(tmp_path, mode):
     ex = ROOT / "examples" / "demo"
-    res = CliRunner().invoke(main, [str(ex / "model.onnx"), str(ex / "manifest.json"), "--out", str(tmp_path),
-                                    "--runs", "50", "--steps", "100", "--inputs", mode, "--no-plot"])
+    res = CliRunner().invoke(
+        main,
+        [
+            str(ex / "model.onnx"),
+            str(ex / "manifest.json"),
+            "--out",
+            str(tmp_path),
+            "--runs",
+            "50",
+            "--steps",
+            "100",
+            "--inputs",
+            mode,
+            "--no-plot",
+        ],
+    )
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "summary.json").read_text())["inputs"] == mode
 
@@ -51,8 +78,22 @@ def test_falsifier_catches_a_planted_unsound_certificate(tmp_path):
     init = next(t for t in m.graph.initializer if t.name == last.input[1])
     init.CopyFrom(numpy_helper.from_array((numpy_helper.to_array(init) * 0.8).astype(np.float32), init.name))
     onnx.save(m, bad / "model.onnx")
-    res = CliRunner().invoke(main, [str(bad / "model.onnx"), str(bad / "manifest.json"), "--out", str(tmp_path / "sim"),
-                                    "--runs", "200", "--steps", "50", "--inputs", "adversarial", "--no-plot"])
+    res = CliRunner().invoke(
+        main,
+        [
+            str(bad / "model.onnx"),
+            str(bad / "manifest.json"),
+            "--out",
+            str(tmp_path / "sim"),
+            "--runs",
+            "200",
+            "--steps",
+            "50",
+            "--inputs",
+            "adversarial",
+            "--no-plot",
+        ],
+    )
     assert res.exit_code == 1, res.output
     assert "VIOLATION" in res.output
     summary = json.loads((tmp_path / "sim" / "summary.json").read_text())
@@ -64,5 +105,7 @@ def test_falsifier_catches_a_planted_unsound_certificate(tmp_path):
 def test_bad_input_exits_3(tmp_path):
     (tmp_path / "model.onnx").write_bytes(b"not a model")
     ex = ROOT / "examples" / "demo"
-    res = CliRunner().invoke(main, [str(tmp_path / "model.onnx"), str(ex / "manifest.json"), "--out", str(tmp_path / "o")])
+    res = CliRunner().invoke(
+        main, [str(tmp_path / "model.onnx"), str(ex / "manifest.json"), "--out", str(tmp_path / "o")]
+    )
     assert res.exit_code == 3 and "bad input" in res.output

@@ -329,7 +329,9 @@ def train(
         + f"; {len(tr.uc):,} input cells"
     )
     if not tr.round_complete:
-        say(f"in-process rounds check {len(tr.round_blocks):,} sampled blocks of the cover (they can never report a PASS)")
+        say(
+            f"in-process rounds check {len(tr.round_blocks):,} sampled blocks of the cover (they can never report a PASS)"
+        )
     if resume is not None:
         tr.load(resume)
     t0 = time.perf_counter()
