@@ -304,6 +304,7 @@ def _empty_stats() -> dict:
         "active_cells": 0,
         "pairs": 0,
         "exempt": 0,
+        "nonfinite": 0,
         **{f"{s}_failed": 0 for s in SUBCHECKS},
         **{f"{s}_violated": 0 for s in SUBCHECKS},
     }
@@ -361,20 +362,22 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         # the radius-free check fails there.
         cerr = np.max(np.abs(t.output(x, np) - s.output(xh, np)), axis=1)
         genuine = (zc[ci] >= 0) & (cerr <= p.eps) & np.all((yh >= Sl) & (yh <= Sh), axis=1)
+        # Written so that NaN (a case's dynamics or output failing somewhere) fails every check.
+        st["nonfinite"] += int((~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)).sum())
         checks = {
-            "b_domain": (mb, mb < 0, genuine & (np.min(room, axis=1) < 0)),
-            "c_output": (mc, mc < 0, genuine & (err > p.eps)),
+            "b_domain": (mb, ~(mb >= 0), genuine & (np.min(room, axis=1) < 0)),
+            "c_output": (mc, ~(mc >= 0), genuine & (err > p.eps)),
             "d_relation": (md, ~(md > 0), genuine & (zy < 0)),
         }
         if collect:
-            bad = (mb < 0) | (mc < 0) | ~(md > 0)
+            bad = ~(mb >= 0) | ~(mc >= 0) | ~(md > 0)
             if bad.any() and sum(len(f) for f in failures) < collect:
                 failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
         for name, (margin, failed, viol) in checks.items():
             violated = failed & viol
             st[f"{name}_failed"] += int(failed.sum())
             st[f"{name}_violated"] += int(violated.sum())
-            mins[name] = min(mins[name], float(np.min(margin)))
+            mins[name] = min(mins[name], float(np.nanmin(margin)) if np.isfinite(margin).any() else np.inf)
             for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
                 sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
                 if len(sel) == 0:
@@ -442,6 +445,11 @@ def c3_result(merged: dict) -> CheckResult:
         "c_output": "(c) successor outputs not epsilon-close with margin",
         "d_relation": "(d) successor not in the relation with margin (z too small)",
     }
+    if st["nonfinite"]:
+        res.passed = False
+        res.reasons.append(
+            f"{st['nonfinite']} (cell, input) pairs gave NaN or infinite values (the case's dynamics or outputs)"
+        )
     for name in SUBCHECKS:
         nf = st[f"{name}_failed"]
         if nf:

@@ -115,7 +115,7 @@ class TCover:
 
     def keep(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         d = np.max(np.abs(self.target.output(x, np) - self.source.output(xh, np)), axis=1)
-        return d <= self.window
+        return ~(d > self.window)  # NaN outputs: the cell may meet T, so it is kept
 
     def to_json(self) -> dict:
         return {

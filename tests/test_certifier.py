@@ -319,3 +319,39 @@ def test_cover_sizes_do_not_overflow_and_huge_grids_are_refused():
     assert tc.candidates > 10**21
     with pytest.raises(OverflowError):
         tc.blocks(16384)
+
+
+@pytest.mark.parametrize("where", ["step_fn", "output_fn"])
+def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
+    """A case whose dynamics (or output map) return NaN on part of X: comparisons with NaN must fail
+    (a NaN margin is not a passing margin), and cells whose outputs are NaN stay in the cover."""
+    case = tmp_path / "nan_case.py"
+    case.write_text(
+        "import dataclasses\nimport cases\nfrom cases import linear\n\n"
+        "def step(x, u, xp):\n"
+        "    y = linear.target_step(x, u, xp)\n"
+        "    return xp.where(x[:, 0:1] > 0.9, float('nan'), y)\n\n"
+        "def output(x, xp):\n"
+        "    return xp.where(x[:, 0:1] > 0.9, float('nan'), x[:, 0:1])\n\n"
+        "def make():\n"
+        "    p = cases.load('linear')\n"
+        f"    t = dataclasses.replace(p.target, {where}={'step' if where == 'step_fn' else 'output'}, output_coords=None)\n"
+        "    return dataclasses.replace(p, target=t, source_file=__file__)\n"
+    )
+    import cases
+    from cases.linear import reference_networks
+    from formats.certificate import write_certificate
+    from formats.manifest import Grid
+
+    pair = cases.load(f"{case}:make")
+    z, k = reference_networks()
+    paths = write_certificate(
+        tmp_path / "cert", pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02)
+    )
+    out = run(load(*paths), Options(workers=1, audit_samples=200))
+    assert failing(out) == ["C3"]
+    c3 = check(out, "C3")
+    assert c3.counts["nonfinite"] > 0
+    assert any("NaN" in r for r in c3.reasons)
+    sub = "b_domain" if where == "step_fn" else "c_output"
+    assert c3.counts[f"{sub}_failed"] > 0  # a NaN margin counts as failing, not passing
