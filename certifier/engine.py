@@ -138,7 +138,11 @@ def run(
     checks: list[CheckResult] = []
     c0, zb, kb = check_c0(loaded, _steps(loaded))
     checks.append(c0)
-    names = [("C1", "inputs"), ("C2", "initial"), ("C3", "step")]
+    names = [
+        ("C1", "inputs: hashes, dimensions, boxes, clamp, declared constants"),
+        ("C2", "initial: every source initial cell has a related witness"),
+        ("C3", "step: every related pair and every source input keeps the relation"),
+    ]
 
     def stop_here() -> Outcome:
         for name, title in names[len(checks) - 1 :]:

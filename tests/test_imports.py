@@ -5,11 +5,12 @@ import sys
 
 CODE = """
 import sys
-import formats, cases, certifier
+import formats, cases, certifier, simulate
 import formats.manifest, formats.model, formats.certificate, formats.network
 import cases.audit, cases.cli, cases.demo, cases.linear, cases.vehicle, cases.double_pendulum
 import certifier.load, certifier.bounds, certifier.cover, certifier.checks, certifier.engine
 import certifier.report, certifier.cli
+import simulate.run, simulate.cli
 for name in cases.BUILTIN:
     cases.load(name)
 assert 'torch' not in sys.modules, [m for m in sys.modules if m.startswith('torch')]
