@@ -35,6 +35,9 @@ from rich.console import Console
 @click.option("--initial-step", type=float, default=None)
 @click.option("--max-minutes", type=float, default=None, help="Training budget (default 9).")
 @click.option("--max-rounds", type=int, default=None, help="Certification rounds at most.")
+@click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto (default): CUDA when present."
+)
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
 @click.option("--quiet", "-q", is_flag=True)
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
@@ -51,6 +54,7 @@ def main(
     initial_step,
     max_minutes,
     max_rounds,
+    device,
     resume,
     quiet,
     debug,
@@ -72,6 +76,7 @@ def main(
             initial_step=initial_step,
             max_minutes=max_minutes,
             max_rounds=max_rounds,
+            device=device,
         )
         cfg = load_config(case, config_file, preset, overrides)
         pair = cases.load(cfg.case, cfg.constants)
@@ -94,8 +99,6 @@ def main(
 
 
 def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> int:
-    import torch
-
     from trainer.export import export
     from trainer.train import train
 
@@ -105,7 +108,9 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
         console.print(f"nsr-train: --resume: no checkpoint at {ckpt}", markup=False)
         return 2
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
-    device = "cuda available (not needed here: networks are small)" if torch.cuda.is_available() else "cpu"
+    from trainer.train import resolve_device
+
+    device = resolve_device(cfg.device)
     say(
         f"training {pair.name} ({pair.constants}): epsilon {cfg.epsilon:g}, steps {cfg.state_step:g}/{cfg.input_step:g}, "
         f"seed {cfg.seed}, budget {cfg.max_minutes:g} min / {cfg.max_rounds} rounds, {device}"
@@ -123,7 +128,30 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
         tr_rounds.append(rr)
 
     tr_rounds: list = []
-    tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say)
+    bar = None
+    if console.is_terminal and not quiet:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        bar = Progress(
+            TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(), console=console, transient=True
+        )
+        task = bar.add_task("training (budget)", total=cfg.max_minutes * 60)
+        bar.start()
+        plain = on_round
+
+        def on_round(rr, last):  # noqa: F811 - the live bar wraps the plain line
+            plain(rr, last)
+            bar.update(
+                task,
+                completed=time.perf_counter() - t0,
+                description=f"round {len(tr_rounds)} phase {last.get('phase')}: {100 * rr.fraction_passing:.2f}% pass",
+            )
+
+    try:
+        tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say)
+    finally:
+        if bar is not None:
+            bar.stop()
     minutes = (time.perf_counter() - t0) / 60
     model_path, manifest_path = export(tr, pair, out, minutes)
     best = tr.history[tr.best[3]] if tr.best else None

@@ -34,7 +34,7 @@ class TrainConfig:
     round_every: int = 400  # iterations between certification rounds
     counterexamples: int = 20000  # kept at most
     chunk_size: int = 16384
-    state_box: dict | None = None  # optional smaller domains for the paper's cases (documented)
+    device: str = "auto"  # auto: CUDA when present, never required
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

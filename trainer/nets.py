@@ -49,7 +49,10 @@ class Net(nn.Module):
             with torch.no_grad():
                 self.skip.weight.zero_()
                 self.skip.bias.zero_()
-        self.clamp = None if clamp is None else tuple(torch.tensor(c, dtype=torch.float64) for c in clamp)
+        self.has_clamp = clamp is not None
+        if clamp is not None:  # buffers, so .to(device) moves them
+            self.register_buffer("clamp_low", torch.tensor(np.asarray(clamp[0]), dtype=torch.float64))
+            self.register_buffer("clamp_high", torch.tensor(np.asarray(clamp[1]), dtype=torch.float64))
         self.inputs = inputs
 
     def forward(self, v: torch.Tensor, clamp: bool = True) -> torch.Tensor:
@@ -60,8 +63,8 @@ class Net(nn.Module):
                 h = torch.relu(h)
         if self.skip is not None:
             h = h + self.skip(v)
-        if clamp and self.clamp is not None:
-            h = torch.minimum(torch.maximum(h, self.clamp[0]), self.clamp[1])
+        if clamp and self.has_clamp:
+            h = torch.minimum(torch.maximum(h, self.clamp_low), self.clamp_high)
         return h
 
     def folded(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -88,7 +91,7 @@ class Net(nn.Module):
     def export(self) -> Network:
         """The exact ReLU chain (Gemm/Relu/clamp) computing this network on the boxes."""
         with torch.no_grad():
-            mats = [(W.detach().numpy().copy(), b.detach().numpy().copy()) for W, b in self.folded()]
+            mats = [(W.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for W, b in self.folded()]
             d = mats[0][0].shape[1]
             M = self.skip_bias
             layers = []
@@ -100,8 +103,8 @@ class Net(nn.Module):
                     if not last:
                         layers.append(Relu())
                     continue
-                A = self.skip.weight.detach().numpy()
-                c = self.skip.bias.detach().numpy()
+                A = self.skip.weight.detach().cpu().numpy()
+                c = self.skip.bias.detach().cpu().numpy()
                 if last:
                     # out = W h + b + A (s - M) + c, where s = v + M is carried alongside h
                     Wf = np.concatenate([W, A], axis=1)
@@ -116,6 +119,6 @@ class Net(nn.Module):
                     bf = np.concatenate([b, np.zeros(d)])
                 layers.append(Affine(Wf, bf))
                 layers.append(Relu())
-            if self.clamp is not None:
-                layers.append(Clamp(self.clamp[0].numpy().copy(), self.clamp[1].numpy().copy()))
+            if self.has_clamp:
+                layers.append(Clamp(self.clamp_low.cpu().numpy().copy(), self.clamp_high.cpu().numpy().copy()))
             return Network(inputs=self.inputs, layers=tuple(layers))

@@ -60,6 +60,17 @@ class RoundResult:
         return 1.0 - self.c3_failed / max(self.c3_pairs, 1)
 
 
+def resolve_device(name: str) -> str:
+    """``auto``: CUDA when present, else the CPU; ``cuda`` fails clearly when there is none."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: torch sees no CUDA device")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+    return name
+
+
 def float32_network(net: Network) -> Network:
     """The network as the certifier will read it: weights rounded to float32."""
     layers = []
@@ -99,6 +110,9 @@ class Trainer:
             clamp=(t.inputs.low, t.inputs.high),
             inputs=("x", "x_hat", "u_hat"),
         )
+        self.device = torch.device(resolve_device(cfg.device))
+        self.z.to(self.device)
+        self.k.to(self.device)
         self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
         self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
         self.tcover = TCover(t, s, cfg.state_step, cfg.epsilon)
@@ -154,7 +168,10 @@ class Trainer:
             c = self.ce[self.rng.integers(0, len(self.ce), nce)]
             n, nh = self.t.n, self.s.n
             x, xh, uh = np.r_[x, c[:, :n]], np.r_[xh, c[:, n : n + nh]], np.r_[uh, c[:, n + nh :]]
-        return torch.tensor(x), torch.tensor(xh), torch.tensor(uh)
+        return self._t(x), self._t(xh), self._t(uh)
+
+    def _t(self, a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=torch.float64, device=self.device)
 
     def losses(self) -> dict[str, torch.Tensor]:
         cfg, t, s = self.cfg, self.t, self.s
@@ -169,10 +186,10 @@ class Trainer:
         u = self.k(torch.cat([x, xh, uh], 1))
         y = t.step(x, u, torch)
         yh = s.step(xh, uh, torch)
-        lo, hi = torch.tensor(s.states.low), torch.tensor(s.states.high)
+        lo, hi = self._t(s.states.low), self._t(s.states.high)
         exempt = ((yh + float(rhoh) + dl < lo) | (yh - float(rhoh) - dl > hi)).any(dim=1)
         err = (t.output(y, torch) - s.output(yh, torch)).abs().max(dim=1).values
-        room = torch.minimum(y - torch.tensor(t.states.low), torch.tensor(t.states.high) - y).min(dim=1).values
+        room = torch.minimum(y - self._t(t.states.low), self._t(t.states.high) - y).min(dim=1).values
         zy = self.z(torch.cat([y, yh], 1))[:, 0]
         active = ((zc + Lz * r) >= -dl).detach() & ~exempt
         good = (err < eps - cfg.gamma).detach() | exempt
@@ -184,7 +201,7 @@ class Trainer:
         l_match = ((err**2) * w).sum() / nact / eps**2
         l_2 = torch.relu(m_z - zc)[good].mean() if good.any() else zc.sum() * 0
         l_4 = torch.relu(m_z + Lz * r + dl + zc)[~good].mean() if (~good).any() else zc.sum() * 0
-        zw = self.z(torch.cat([torch.tensor(self.w_best), torch.tensor(self.s0c)], 1))[:, 0]
+        zw = self.z(torch.cat([self._t(self.w_best), self._t(self.s0c)], 1))[:, 0]
         l_1 = torch.relu(m_z + Lz * self.r0 + dl - zw).mean()
         return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, "Lz": Lz, "LK": LK}
 
@@ -300,7 +317,7 @@ class Trainer:
         tmp.replace(path)
 
     def load(self, path: Path) -> None:
-        state = torch.load(path, weights_only=False)
+        state = torch.load(path, weights_only=False, map_location=self.device)
         self.z.load_state_dict(state["z"])
         self.k.load_state_dict(state["k"])
         self.opt_z.load_state_dict(state["opt_z"])
