@@ -355,3 +355,20 @@ def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
     assert any("NaN" in r for r in c3.reasons)
     sub = "b_domain" if where == "step_fn" else "c_output"
     assert c3.counts[f"{sub}_failed"] > 0  # a NaN margin counts as failing, not passing
+
+
+def test_onnxruntime_disagreement_is_bad_input(linear_cert, monkeypatch):
+    """If onnxruntime computes something else than nsr's reading of the graph, the file means
+    something nsr does not understand: refused as bad input, never certified."""
+    import certifier.load as L
+    from formats.errors import FormatError
+
+    real = L.onnxruntime_forward
+
+    def skewed(data, x, xh, uh):
+        z, k = real(data, x, xh, uh)
+        return z, k + 0.01
+
+    monkeypatch.setattr(L, "onnxruntime_forward", skewed)
+    with pytest.raises(FormatError, match="output 'K' onnxruntime and nsr's reading of the graph disagree"):
+        load(*linear_cert)

@@ -53,6 +53,11 @@ def test_export_is_exact_and_onnxruntime_agrees():
     assert np.max(np.abs(k2.forward(vk) - kt)) < 1e-5  # float32 rounding only
 
 
+def _losses(tr):
+    with torch.no_grad():
+        return {k: float(v) for k, v in tr.losses().items()}
+
+
 def _linear_trainer():
     return Trainer(load_config("linear", None, "default", {}), cases.load("linear"))
 
@@ -69,11 +74,11 @@ def _set_exact_interface(tr):
 def test_output_loss_vanishes_for_the_exact_interface_and_grows_with_a_wrong_gain():
     tr = _linear_trainer()
     _set_exact_interface(tr)
-    good = tr.losses()
+    good = _losses(tr)
     with torch.no_grad():
         tr.k.skip.weight.mul_(0.5)
-    bad = tr.losses()
-    assert float(bad["c"]) > float(good["c"]) and float(bad["match"]) > 10 * float(good["match"])
+    bad = _losses(tr)
+    assert bad["c"] > good["c"] and bad["match"] > 10 * good["match"]
 
 
 def test_lipschitz_bound_costs_in_the_output_hinge():
@@ -81,26 +86,26 @@ def test_lipschitz_bound_costs_in_the_output_hinge():
     output loss: the radii are computed from the torch bound, as the certifier computes them."""
     tr = _linear_trainer()
     _set_exact_interface(tr)
-    base = float(tr.losses()["c"])
+    base = _losses(tr)["c"]
     with torch.no_grad():  # a dead unit with huge weights: same K on the boxes, much larger bound
         tr.k.layers[0].weight[0].fill_(1000.0)
         tr.k.layers[0].bias[0] = -1e7
         tr.k.layers[-1].weight[0, 0] = 1.0
-    inflated = tr.losses()
-    assert float(inflated["LK"]) > 100 and float(inflated["c"]) > base
+    inflated = _losses(tr)
+    assert inflated["LK"] > 100 and inflated["c"] > base
 
 
 def test_in_and_out_hinges_follow_the_one_step_error():
     tr = _linear_trainer()
     _set_exact_interface(tr)
-    L = tr.losses()
+    L = _losses(tr)
     # Where |q| is large K clamps, the one-step error exceeds eps - gamma, and z (initially +1
     # everywhere) is pushed below the out threshold; elsewhere z is already above the margin.
-    assert float(L["out"]) > 0.0 and float(L["in"]) == 0.0
+    assert L["out"] > 0.0 and L["in"] == 0.0
     with torch.no_grad():
         tr.z.layers[-1].bias.fill_(-5.0)
-    L = tr.losses()
-    assert float(L["in"]) > 1.0 and float(L["out"]) == 0.0
+    L = _losses(tr)
+    assert L["in"] > 1.0 and L["out"] == 0.0
 
 
 def test_resume_continues_where_it_stopped(tmp_path):
@@ -141,3 +146,21 @@ def test_bad_case_and_bad_config(tmp_path):
     cfg.write_text("no_such_setting = 1\n")
     res = CliRunner().invoke(train_cli, ["demo", "--out", str(tmp_path), "--config", str(cfg)])
     assert res.exit_code == 3 and "no_such_setting is not a training setting" in res.output
+
+
+def test_paper_preset_has_the_papers_architectures_and_exports_exactly():
+    cfg = load_config("linear", None, "paper", {})
+    assert cfg.z_hidden == [20] * 5 and cfg.k_hidden == [200] * 5 and cfg.period == 500
+    tr = Trainer(cfg, cases.load("linear"))
+    tr.train_steps(3)
+    rng = np.random.default_rng(0)
+    v = np.concatenate(
+        [
+            cases.load("linear").target.states.sample(rng, 50),
+            rng.uniform(-1, 1, (50, 1)),
+            rng.uniform(-0.5, 0.5, (50, 1)),
+        ],
+        1,
+    )
+    np.testing.assert_allclose(tr.k.export().forward(v), tr.k(torch.tensor(v)).detach().numpy(), atol=1e-10)
+    assert len([layer for layer in tr.k.export().affine_layers()]) == 6

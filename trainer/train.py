@@ -164,6 +164,12 @@ class Trainer:
         i = self.rng.integers(0, len(self.cx), B - nce)
         j = self.rng.integers(0, len(self.uc), B - nce)
         x, xh, uh = self.cx[i], self.cxh[i], self.uc[j]
+        # Half of the grid rows are cell centres, half random points inside the same cells.
+        half = (B - nce) // 2
+        g = self.tcover.grid.steps
+        x, xh = x.copy(), xh.copy()
+        x[:half] += self.rng.uniform(-0.5, 0.5, (half, self.t.n)) * g[: self.t.n]
+        xh[:half] += self.rng.uniform(-0.5, 0.5, (half, self.s.n)) * g[self.t.n :]
         if nce:
             c = self.ce[self.rng.integers(0, len(self.ce), nce)]
             n, nh = self.t.n, self.s.n
@@ -171,7 +177,7 @@ class Trainer:
         return self._t(x), self._t(xh), self._t(uh)
 
     def _t(self, a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(a, dtype=torch.float64, device=self.device)
+        return torch.tensor(a, dtype=torch.float64, device=self.device)
 
     def losses(self) -> dict[str, torch.Tensor]:
         cfg, t, s = self.cfg, self.t, self.s
