@@ -17,7 +17,7 @@ from cases.audit import audit_system
 from cases.system import System
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
-from certifier.cover import AxisGrid, TCover, witnesses
+from certifier.cover import AxisGrid, TCover
 from certifier.load import Loaded, with_spec
 from formats.model import clamp_range
 from formats.network import Network
@@ -72,31 +72,6 @@ class Problem:
     s0grid: AxisGrid
     r0: float
     witnesses: np.ndarray
-
-    @staticmethod
-    def build(loaded: Loaded, zb: Bounds, kb: Bounds) -> Problem:
-        m = loaded.manifest
-        target = with_spec(loaded.pair.target, m.target)
-        source = with_spec(loaded.pair.source, m.source)
-        ugrid = AxisGrid.over(source.inputs, m.grid.input_step)
-        s0grid = AxisGrid.over(source.initial, m.grid.initial_step)
-        return Problem(
-            target=target,
-            source=source,
-            z=loaded.z,
-            k=loaded.k,
-            Lz=zb.used,
-            LK=kb.used,
-            eps=m.epsilon,
-            delta=m.delta,
-            tcover=TCover(target, source, m.grid.state_step, m.epsilon),
-            ugrid=ugrid,
-            ucentres=ugrid.all_centres(),
-            rho=ugrid.radius,
-            s0grid=s0grid,
-            r0=s0grid.radius,
-            witnesses=witnesses(target.initial, m.grid.witness_step, m.grid.witness_points),
-        )
 
     def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
