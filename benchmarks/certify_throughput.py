@@ -39,6 +39,20 @@ def k_flops_per_row(net) -> int:
     return sum(2 * layer.W.shape[0] * layer.W.shape[1] for layer in net.layers if isinstance(layer, Affine))
 
 
+def refined(folder: Path, factor: float, tmp: Path) -> Path:
+    """A copy of a certificate whose manifest asks for grid steps divided by ``factor``."""
+    import json
+    import shutil
+
+    out = tmp / f"{folder.name}-fine"
+    shutil.copytree(folder, out, dirs_exist_ok=True)
+    m = json.loads((out / "manifest.json").read_text())
+    for key in ("state_step", "input_step"):
+        m["grid"][key] /= factor
+    (out / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
 def bench(name: str, folder: Path, chunk: int, repeat: int) -> dict:
     loaded = load(folder / "model.onnx", folder / "manifest.json")
     res = {"name": name}
@@ -100,11 +114,15 @@ def main() -> None:
         "numpy K GFLOP/s / f64 peak",
     )
     rows = []
-    for name in ("linear", "demo"):
-        folder = ROOT / "examples" / name
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp())
+    jobs = [(name, ROOT / "examples" / name) for name in ("linear", "demo")]
+    jobs += [(f"{name}, steps / 2", refined(ROOT / "examples" / name, 2.0, tmp)) for name in ("linear", "demo")]
+    for name, folder in jobs:
         if not (folder / "manifest.json").is_file():
             continue
-        r = bench(name, folder, args.chunk_size, args.repeat)
+        r = bench(name, folder, args.chunk_size, 1 if "/" in name else args.repeat)
         gf = r["k_numpy_rows_per_s"] * r["k_flops_per_row"] / 1e9
         rows.append(
             (
