@@ -27,8 +27,6 @@ on a convex domain its supremum is a Lipschitz constant in the infinity norm.
 
 from __future__ import annotations
 
-import numpy as np
-
 from cases.system import Box, Lipschitz, Pair, System, projection
 
 TAU = 0.1
@@ -119,6 +117,3 @@ def make(constants: str = "sound") -> Pair:
         constant_sets=tuple(CONSTANTS),
         source_file=__file__,
     )
-
-
-__all__ = ["make", "TAU", "np"]

@@ -8,7 +8,6 @@ radius-free version already fails at a centre that is itself a genuine counterex
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -436,14 +435,4 @@ def c3_result(merged: dict) -> CheckResult:
     return res
 
 
-__all__ = [
-    "CheckResult",
-    "Problem",
-    "check_c0",
-    "check_c1",
-    "check_c2",
-    "step_block",
-    "merge_blocks",
-    "c3_result",
-    "dataclasses",
-]
+__all__ = ["CheckResult", "Problem", "c3_result", "check_c0", "check_c1", "check_c2", "merge_blocks", "step_block"]
