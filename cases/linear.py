@@ -100,13 +100,20 @@ def make(constants: str = "sound") -> Pair:
 
 
 def reference_networks(
-    *, k_gain: float = 1.0, k_bias: float = 0.0, clamp: bool = True, ignore_q: bool = False, slab: float | None = None
+    *,
+    k_gain: float = 1.0,
+    k_bias: float = 0.0,
+    clamp: bool = True,
+    clamp_to: float = 2.8,
+    ignore_q: bool = False,
+    slab: float | None = None,
 ):
     """The hand-written relation and interface as exact ReLU networks (``formats.network.Network``).
 
     z(p, q, xh) = 0.7 - relu(q) - relu(-q); K = clamp_U(relu(G v + M) - M) with G the interface gain
     above and M = 20 (larger than |G v| on the boxes, so the ReLU is the identity there). The keyword
-    arguments plant bugs for the tests: a wrong gain, a bias, no clamp, a relation that ignores q, and
+    arguments plant bugs for the tests: a wrong gain, a bias, no clamp or a clamp wider than U
+    (``clamp_to``), a relation that ignores q, and
     ``slab=q0``: the relation z = 0.005 - |q - q0|, a slab thinner than a grid cell.
     """
     import numpy as np
@@ -133,6 +140,6 @@ def reference_networks(
     k = mlp(
         [(G, np.array([M + k_bias])), (np.array([[1.0]]), np.array([-M]))],
         ("x", "x_hat", "u_hat"),
-        clamp=(np.array([-2.8]), np.array([2.8])) if clamp else None,
+        clamp=(np.array([-clamp_to]), np.array([clamp_to])) if clamp else None,
     )
     return z, k

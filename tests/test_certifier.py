@@ -372,3 +372,48 @@ def test_onnxruntime_disagreement_is_bad_input(linear_cert, monkeypatch):
     monkeypatch.setattr(L, "onnxruntime_forward", skewed)
     with pytest.raises(FormatError, match="output 'K' onnxruntime and nsr's reading of the graph disagree"):
         load(*linear_cert)
+
+
+def test_k_clamped_wider_than_u_fails_c1(tmp_path):
+    out = certify(*build_linear(tmp_path, clamp_to=3.0))
+    assert failing(out) == ["C1"]
+    assert any("final clamp" in r and "is not inside U" in r for r in check(out, "C1").reasons)
+
+
+def test_cells_without_output_slack_fail_c0(tmp_path):
+    out = certify(*build_linear(tmp_path, grid=dict(state_step=0.2, input_step=0.2)))
+    assert failing(out) == ["C0"]
+    assert any("no output slack" in r for r in check(out, "C0").reasons)
+    assert [c.passed for c in out.checks[1:]] == [None, None, None]
+
+
+@pytest.mark.parametrize(
+    "which, box, message",
+    [
+        ("target", dict(states=([-1.5, -1.0], [1.2, 1.0])), "is not inside the case's"),
+        ("source", dict(initial=([-0.5], [1.5])), "is not inside the case's"),
+        (
+            "target",
+            dict(initial=([-0.6, -0.5], [0.6, 0.5]), states=([-0.5, -1.0], [1.2, 1.0])),
+            "initial is not inside",
+        ),
+    ],
+)
+def test_inconsistent_boxes_fail_c1(tmp_path, which, box, message):
+    import dataclasses
+
+    import cases
+    from formats.certificate import system_spec
+
+    pair = cases.load("linear")
+    spec = system_spec(getattr(pair, which))
+    spec = dataclasses.replace(spec, **{k: cases.Box(*v) for k, v in box.items()})
+    out = certify(*build_linear(tmp_path, **{which: spec}))
+    assert failing(out) == ["C1"]
+    assert any(message in r for r in check(out, "C1").reasons)
+
+
+def test_witness_outside_x0_fails_c1(tmp_path):
+    out = certify(*build_linear(tmp_path, witness_points=[[0.0, 0.0], [0.9, 0.0]]))
+    assert failing(out) == ["C1"]
+    assert any("grid.witnesses.points[1]" in r and "is not in X0" in r for r in check(out, "C1").reasons)
