@@ -16,9 +16,9 @@ import numpy as np
 
 from cases.system import Box, System
 
-# An observed ratio must exceed the declared constant by this relative amount to count as a
-# refutation: far above the float64 error of a difference quotient at the step sizes used here.
-REFUTE_RTOL = 1e-6
+# On top of the rounding allowance below, an observed ratio must exceed the declared constant by this
+# relative amount to count as a refutation.
+REFUTE_RTOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class ConstantAudit:
     system: str
     name: str  # "L_x", "L_u" or "L_h"
     declared: float
-    observed: float
+    observed: float  # a lower bound on the true ratio at the two points (rounding accounted for)
     point_a: dict
     point_b: dict
 
@@ -52,19 +52,30 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.max(np.abs(v), axis=-1)
 
 
+# Rounding of one evaluation of f or h is taken to be at most this many ulps of its magnitude. A
+# difference quotient is only as good as its numerator, so the audit uses a lower bound on the true
+# ratio: (||fa - fb|| - 2 ULPS eps max(||fa||, ||fb||)) / ||a - b||. Without it, two points a few
+# 1e-10 apart produce ratios above the true constant by float noise alone, and a correct constant
+# would be "refuted".
+ULPS = 64
+
+
 def _ratios(kind: str, sys: System, a: np.ndarray, b: np.ndarray, u: np.ndarray, ub: np.ndarray):
-    """Difference quotients for a batch of pairs (a, u) vs (b, ub)."""
+    """Lower bounds on the difference quotients for a batch of pairs (a, u) vs (b, ub)."""
     if kind == "L_x":
-        num = _norm(sys.step(a, u, np) - sys.step(b, u, np))
+        fa, fb = sys.step(a, u, np), sys.step(b, u, np)
         den = _norm(a - b)
     elif kind == "L_u":
-        num = _norm(sys.step(a, u, np) - sys.step(a, ub, np))
+        fa, fb = sys.step(a, u, np), sys.step(a, ub, np)
         den = _norm(u - ub)
     else:
-        num = _norm(sys.output(a, np) - sys.output(b, np))
+        fa, fb = sys.output(a, np), sys.output(b, np)
         den = _norm(a - b)
+    eps = np.finfo(np.float64).eps
+    num = _norm(fa - fb) - 2 * ULPS * eps * np.maximum(_norm(fa), _norm(fb))
+    den = den * (1 + 4 * eps)
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(den > 0, num / den, 0.0)
+        r = np.where(den > 0, np.maximum(num, 0.0) / den, 0.0)
     return np.nan_to_num(r, nan=0.0, posinf=0.0)
 
 

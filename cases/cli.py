@@ -39,14 +39,16 @@ def main(case, constants, samples, rounds, seed, as_json):
     if as_json:
         click.echo(json.dumps([r.to_json() for r in results], indent=2))
     table = Table(title=f"{pair.name} ({pair.constants} constants)")
-    for col in ("system", "constant", "declared", "largest ratio seen", "verdict"):
+    for col in ("system", "constant", "declared", "largest ratio seen", "where (x | u)", "verdict"):
         table.add_column(col)
     for r in results:
+        where = ", ".join(f"{v:.4g}" for v in r.point_a["x"]) + " | " + ", ".join(f"{v:.4g}" for v in r.point_a["u"])
         table.add_row(
             r.system,
             r.name,
             f"{r.declared:g}",
             f"{r.observed:.6g}",
+            where,
             "[red]REFUTED[/red]" if r.refuted else "not refuted",
         )
     console.print(table)

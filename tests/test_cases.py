@@ -166,3 +166,19 @@ def test_demo_reference_interface_certifies_on_the_default_grid():
     res = c3_result(merge_blocks([step_block(p, a, b, 16384) for a, b in p.tcover.blocks(16384)]))
     assert res.passed, res.reasons
     assert res.counts["pairs"] > 1_000_000
+
+
+def test_audit_never_refutes_a_tight_constant_by_rounding():
+    """The demo source's L_x = 0.975 is attained exactly at hh = 1. Pairs a hair apart there give
+    float quotients above 0.975; the audit's rounding allowance keeps them from 'refuting' it."""
+    from cases.audit import _ratios, audit_constant
+
+    src = cases.load("demo").source
+    a = np.array([[1.0]])
+    b = np.array([[0.9999999998562592]])  # the pair an earlier audit "refuted" the constant with
+    u = np.array([[0.8697624635470735]])
+    naive = np.max(np.abs(src.step(a, u, np) - src.step(b, u, np))) / np.max(np.abs(a - b))
+    assert naive > 0.975 * (1 + 1e-7)  # what plain float arithmetic says
+    assert _ratios("L_x", src, a, b, u, u)[0] <= 0.975
+    res = audit_constant(src, "L_x", samples=20000, rounds=120)
+    assert not res.refuted and res.observed == pytest.approx(0.975, rel=1e-6)
