@@ -87,6 +87,11 @@ def main(
         console.print(f"nsr-train: bad input: {exc}", markup=False)
         sys.exit(3)
     try:
+        import torch  # noqa: F401
+    except ImportError:
+        console.print("nsr-train: needs torch, the 'train' extra: pip install 'nsr[train]'", markup=False)
+        sys.exit(2)
+    try:
         sys.exit(_run(console, cfg, pair, Path(out_dir), resume, quiet))
     except ValueError as exc:
         console.print(f"nsr-train: {exc}", markup=False)
