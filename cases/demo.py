@@ -24,7 +24,7 @@ The balance tank cannot be steered but is stable (h2' = 0.6 h2 + 0.2 h1 moves to
 the top of its interval a cell centre moves down by about 0.1, at the bottom up by at least
 0.2 * 0.3 - 0.4 * 0.005 = 0.058, more than the successor radius, so target successors stay in X.
 The error direction is actuated directly, the loop contracts in one step and n + nh = 3: the three
-properties ../shared/notes/certifiable-cases.md asks of a pair certifiable on a grid.
+properties docs/certifiable-cases.md asks of a pair certifiable on a grid.
 ``tests/test_cases.py`` runs check C3 with this interface on the default grid (it passes, also with
 L_K inflated threefold, as a trained network's bound will be).
 

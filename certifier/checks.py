@@ -1,4 +1,4 @@
-"""The checks C0-C3 of ../shared/spec/certificate.md, on NumPy arrays.
+"""The checks C0-C3 of docs/certificate-spec.md, on NumPy arrays.
 
 Every comparison keeps the margin delta. Margins are reported with the sign convention "a check
 holds when its margin is >= 0" (C3 (d) and C2's z-part: "> 0"). A failure is *violated* when the
