@@ -164,3 +164,18 @@ def test_paper_preset_has_the_papers_architectures_and_exports_exactly():
     )
     np.testing.assert_allclose(tr.k.export().forward(v), tr.k(torch.tensor(v)).detach().numpy(), atol=1e-10)
     assert len([layer for layer in tr.k.export().affine_layers()]) == 6
+
+
+def test_same_seed_same_model():
+    """--seed makes a run reproducible: the same exported weights, bit for bit."""
+    cfg = load_config("linear", None, "default", {"max_rounds": 1, "round_every": 30})
+    pair = cases.load("linear")
+    a, b = train(cfg, pair), train(cfg, pair)
+    for la, lb in zip(
+        a.k.export().affine_layers() + a.z.export().affine_layers(),
+        b.k.export().affine_layers() + b.z.export().affine_layers(),
+    ):
+        np.testing.assert_array_equal(la.W, lb.W)
+        np.testing.assert_array_equal(la.b, lb.b)
+    c = train(load_config("linear", None, "default", {"max_rounds": 1, "round_every": 30, "seed": 1}), pair)
+    assert not np.array_equal(a.k.export().affine_layers()[0].W, c.k.export().affine_layers()[0].W)
