@@ -117,6 +117,14 @@ def _run(
     from formats.manifest import write_json_atomic
 
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
+    from pathlib import Path
+
+    for opt, path in (("--json", json_path), ("--junit", junit_path)):
+        if path and path != "-" and not Path(path).resolve().parent.is_dir():
+            console.print(
+                f"nsr-certify: {opt} {path}: the folder {Path(path).resolve().parent} does not exist", markup=False
+            )
+            return EXIT_USAGE
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         loaded = load(model, manifest)

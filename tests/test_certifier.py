@@ -417,3 +417,10 @@ def test_witness_outside_x0_fails_c1(tmp_path):
     out = certify(*build_linear(tmp_path, witness_points=[[0.0, 0.0], [0.9, 0.0]]))
     assert failing(out) == ["C1"]
     assert any("grid.witnesses.points[1]" in r and "is not in X0" in r for r in check(out, "C1").reasons)
+
+
+def test_cli_report_into_a_missing_folder_is_a_usage_error(linear_cert, tmp_path):
+    res = CliRunner().invoke(
+        main, [str(linear_cert[0]), str(linear_cert[1]), "--json", str(tmp_path / "no" / "r.json")]
+    )
+    assert res.exit_code == 2 and "does not exist" in res.output
