@@ -191,20 +191,29 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
 
 
 def check_c2(p: Problem, chunk: int) -> CheckResult:
-    """Every Xh0-cell has a witness x0 in X0 related to all of it."""
+    """Every Xh0-cell has a witness x0 in X0 related to all of it.
+
+    Initial cells are streamed by index in chunks; only counts, the minimum and the worst rows are
+    kept, so memory does not grow with the number of cells."""
     res = CheckResult("C2", "initial: every source initial cell has a related witness", True)
-    centres = p.s0grid.all_centres()
+    grid = p.s0grid
+    n_cells = grid.size
     W = p.witnesses
     hw = p.target.output(W, np)
-    best = np.full(len(centres), -np.inf)
-    best_w = np.zeros(len(centres), dtype=np.int64)
-    centre_ok = np.zeros(len(centres), dtype=bool)
     Lhh = p.source.lipschitz.h
     wper = max(1, min(len(W), chunk))
     cper = max(1, chunk // wper)
-    for s in range(0, len(centres), cper):
-        c = centres[s : s + cper]
+    counts = {"failed": 0, "violated": 0}
+    lowest = np.inf
+    worst: dict[str, list] = {}
+    for s in range(0, n_cells, cper):
+        ids = np.arange(s, min(s + cper, n_cells), dtype=np.int64)
+        c = grid.centres(np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
         hc = p.source.output(c, np)
+        best = np.full(len(c), -np.inf)
+        best_w = np.zeros(len(c), dtype=np.int64)
+        centre_ok = np.zeros(len(c), dtype=bool)
+        exact = np.zeros(len(c), dtype=bool)  # some witness passes with mh == 0 exactly (allowed)
         for w0 in range(0, len(W), wper):
             Wc = W[w0 : w0 + wper]
             z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
@@ -214,56 +223,50 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
             score = np.minimum(mz, mh)
             j = np.argmax(score, axis=1)
             sc = score[np.arange(len(c)), j]
-            better = sc > best[s : s + cper]
-            best[s : s + cper] = np.where(better, sc, best[s : s + cper])
-            best_w[s : s + cper] = np.where(better, w0 + j, best_w[s : s + cper])
-            centre_ok[s : s + cper] |= np.any((z >= 0) & (err <= p.eps), axis=1)
-    failed = ~(best > 0)
-    # best > 0 needs mz > 0 and mh > 0; mh == 0 exactly also passes the spec, so recheck those
-    eq = failed & (best == 0)
-    if np.any(eq):
-        for i in np.nonzero(eq)[0]:
-            w = W[best_w[i]][None]
-            mz = p.zval(w, centres[i][None])[0] - M.initial_z_radius(p) - M.delta(p)
-            failed[i] = not mz > 0
-    viol = failed & ~centre_ok
+            better = sc > best
+            best = np.where(better, sc, best)
+            best_w = np.where(better, w0 + j, best_w)
+            centre_ok |= np.any((z >= 0) & (err <= p.eps), axis=1)
+            exact |= np.any((mz > 0) & (mh == 0), axis=1)
+        failed = ~(best > 0) & ~exact
+        viol = failed & ~centre_ok
+        counts["failed"] += int(failed.sum())
+        counts["violated"] += int(viol.sum())
+        if len(best):
+            lowest = min(lowest, float(np.min(best)))
+        for group, mask in (("violated", viol), ("inconclusive", failed & ~viol), ("tightest", np.ones(len(c), bool))):
+            sel = np.nonzero(mask)[0]
+            order = sel[np.lexsort((sel, best[sel]))[:WORST]]
+            rows = worst.setdefault(group, [])
+            rows.extend(
+                {
+                    "key": (float(best[i]), int(ids[i])),
+                    "centre": c[i].tolist(),
+                    "half_width": p.r0,
+                    "best_witness": W[best_w[i]].tolist(),
+                    "margin": float(best[i]),
+                    "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
+                }
+                for i in order
+            )
+            worst[group] = sorted(rows, key=lambda r: r["key"])[:WORST]
     res.counts = {
-        "initial_cells": int(len(centres)),
+        "initial_cells": int(n_cells),
         "witnesses": int(len(W)),
-        "pairs": int(len(centres) * len(W)),
-        "failed": int(failed.sum()),
-        "violated": int(viol.sum()),
-        "inconclusive": int((failed & centre_ok).sum()),
+        "pairs": int(n_cells * len(W)),
+        "failed": counts["failed"],
+        "violated": counts["violated"],
+        "inconclusive": counts["failed"] - counts["violated"],
     }
-    res.margins = {"min_best_witness_margin": float(np.min(best)) if len(best) else None}
-
-    def rows(mask):
-        sel = np.nonzero(mask)[0]
-        order = sel[np.lexsort((sel, best[sel]))[:WORST]]
-        return [
-            {
-                "centre": centres[i].tolist(),
-                "half_width": p.r0,
-                "best_witness": W[best_w[i]].tolist(),
-                "margin": float(best[i]),
-                "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
-            }
-            for i in order
-        ]
-
+    res.margins = {"min_best_witness_margin": None if not np.isfinite(lowest) else lowest}
     res.worst = {
-        "initial": {
-            "violated": rows(viol),
-            "inconclusive": rows(failed & ~viol),
-            "tightest": rows(np.ones(len(best), bool)),
-        }
+        "initial": {g: [{k: v for k, v in r.items() if k != "key"} for r in rows] for g, rows in worst.items() if rows}
     }
-    res.worst["initial"] = {g: v for g, v in res.worst["initial"].items() if v}
-    if failed.any():
+    if counts["failed"]:
         res.passed = False
         res.reasons.append(
-            f"{int(failed.sum())} of {len(centres)} source initial cells have no witness related to the whole cell "
-            f"({int(viol.sum())} violated: no witness relates even the centre)"
+            f"{counts['failed']} of {n_cells} source initial cells have no witness related to the whole cell "
+            f"({counts['violated']} violated: no witness relates even the centre)"
         )
     return res
 

@@ -114,17 +114,34 @@ def _worker_block(args: tuple[int, int, int]) -> dict:
     return step_block(_WORKER["p"], start, stop, chunk)
 
 
+MAX_MATERIALISED = 20_000_000  # input-cell centres or witnesses held in memory at most
+
+
+def cost_of(loaded: Loaded) -> dict:
+    """Cover sizes from the grids alone (nothing is enumerated), in Python ints."""
+    m = loaded.manifest
+    target = with_spec(loaded.pair.target, m.target)
+    source = with_spec(loaded.pair.source, m.source)
+    tcover = TCover(target, source, m.grid.state_step, m.epsilon)
+    inputs = AxisGrid.over(source.inputs, m.grid.input_step).size
+    initial = AxisGrid.over(source.initial, m.grid.initial_step).size
+    wit = (len(m.grid.witness_points) if m.grid.witness_points is not None else 0) + (
+        AxisGrid.over(target.initial, m.grid.witness_step).size if m.grid.witness_step is not None else 0
+    )
+    return {
+        "t_cover_candidates": tcover.candidates,
+        "input_cells": inputs,
+        "pairs_upper_bound": tcover.candidates * inputs,
+        "initial_cells": initial,
+        "witnesses": wit,
+        "initial_pairs": initial * wit,
+    }
+
+
 def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> tuple[Problem, dict]:
     m = loaded.manifest
     p = _problem(m, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
-    cost = {
-        "t_cover_candidates": p.tcover.candidates,
-        "input_cells": len(p.ucentres),
-        "pairs_upper_bound": p.tcover.candidates * len(p.ucentres),
-        "initial_cells": p.s0grid.size,
-        "witnesses": len(p.witnesses),
-    }
-    return p, cost
+    return p, cost_of(loaded)
 
 
 def run(
@@ -157,6 +174,27 @@ def run(
     checks.append(c1)
     if not c1.passed:  # nothing below is meaningful with wrong inputs
         return stop_here()
+    cost = cost_of(loaded)
+    say(
+        f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
+        f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "
+        f"{cost['witnesses']:,} witnesses"
+    )
+    too_big = [
+        f"{cost['pairs_upper_bound']:,} (cell, input) pairs" if cost["pairs_upper_bound"] > opts.max_pairs else "",
+        f"{cost['initial_pairs']:,} (initial cell, witness) pairs" if cost["initial_pairs"] > opts.max_pairs else "",
+    ]
+    too_big = [t for t in too_big if t]
+    if too_big and not opts.force:
+        raise TooExpensive(
+            f"{' and '.join(too_big)} is above --max-pairs {opts.max_pairs:,}; "
+            "use a coarser grid, raise --max-pairs, or pass --force"
+        )
+    for key in ("input_cells", "witnesses"):
+        if cost[key] > MAX_MATERIALISED:
+            raise TooExpensive(
+                f"{cost[key]:,} {key.replace('_', ' ')} is more than nsr holds in memory ({MAX_MATERIALISED:,})"
+            )
     p, cost = plan(loaded, zb, kb)
     covers = {
         "t_cover": p.tcover.to_json(),
@@ -164,16 +202,6 @@ def run(
         "initial_cover": {**p.s0grid.to_json(), "cells": p.s0grid.size},
         "witnesses": len(p.witnesses),
     }
-    say(
-        f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
-        f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "
-        f"{cost['witnesses']:,} witnesses"
-    )
-    if cost["pairs_upper_bound"] > opts.max_pairs and not opts.force:
-        raise TooExpensive(
-            f"{cost['pairs_upper_bound']:,} (cell, input) pairs is above --max-pairs {opts.max_pairs:,}; "
-            "use a coarser grid, raise --max-pairs, or pass --force"
-        )
     c2 = check_c2(p, opts.chunk_size)
     checks.append(c2)
     if not c2.passed and opts.fail_fast:

@@ -424,3 +424,11 @@ def test_cli_report_into_a_missing_folder_is_a_usage_error(linear_cert, tmp_path
         main, [str(linear_cert[0]), str(linear_cert[1]), "--json", str(tmp_path / "no" / "r.json")]
     )
     assert res.exit_code == 2 and "does not exist" in res.output
+
+
+def test_cli_refuses_an_initial_check_above_max_pairs(tmp_path):
+    """The cost check covers C2 too: 10,000 initial cells x witnesses is refused before any work."""
+    model, manifest = build_linear(tmp_path, grid=dict(initial_step=0.0001))
+    res = CliRunner().invoke(main, [str(model), str(manifest), "--max-pairs", "10000000"])
+    assert res.exit_code == 2
+    assert "(initial cell, witness) pairs is above --max-pairs" in res.output
