@@ -14,7 +14,7 @@ import warnings
 import click
 from rich.console import Console
 
-from formats.errors import FormatError
+from formats.errors import guarded
 
 EXIT_PASS, EXIT_FAIL, EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
 
@@ -93,19 +93,26 @@ class Progress:
 def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet, debug):
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1."""
     console = Console(stderr=True, highlight=False, soft_wrap=True)
-    try:
-        code = _run(
-            console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet
+    sys.exit(
+        guarded(
+            "nsr-certify",
+            console,
+            debug,
+            lambda: _run(
+                console,
+                model,
+                manifest,
+                json_path,
+                junit_path,
+                workers,
+                chunk_size,
+                max_pairs,
+                force,
+                all_checks,
+                quiet,
+            ),
         )
-    except FormatError as exc:
-        console.print(f"nsr-certify: bad input: {exc}", markup=False)
-        code = EXIT_INPUT
-    except Exception as exc:  # noqa: BLE001 - one line, then a distinct exit code
-        if debug:
-            console.print_exception()
-        console.print(f"nsr-certify: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
-        code = EXIT_INTERNAL
-    sys.exit(code)
+    )
 
 
 def _run(

@@ -19,3 +19,26 @@ class FormatError(ValueError):
     def __str__(self) -> str:
         where = f"{self.field} " if self.field else ""
         return f"{self.file}: {where}{self.message}"
+
+
+EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL = 2, 3, 4
+
+
+def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseException], ...] = ()) -> int:
+    """Run a CLI body and map failures to one line and a distinct exit code.
+
+    FormatError: bad input (3); ``usage_errors``: usage (2); anything else: internal (4, traceback
+    only with --debug). ``console`` is the command's stderr console (anything with ``print``)."""
+    try:
+        return fn()
+    except FormatError as exc:
+        console.print(f"{tool}: bad input: {exc}", markup=False)
+        return EXIT_INPUT
+    except usage_errors as exc:
+        console.print(f"{tool}: {exc}", markup=False)
+        return EXIT_USAGE
+    except Exception as exc:  # noqa: BLE001 - one line, then a distinct exit code
+        if debug:
+            console.print_exception()
+        console.print(f"{tool}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
+        return EXIT_INTERNAL

@@ -37,19 +37,11 @@ from rich.console import Console
 @click.option("--debug", is_flag=True)
 def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug):
     """Simulate the closed loop of a certificate's interface and look for violations."""
-    from formats.errors import FormatError
+    from formats.errors import guarded
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)
-    try:
-        sys.exit(_run(console, model, manifest, Path(out_dir), runs, steps, mode, seed, keep, no_plot))
-    except FormatError as exc:
-        console.print(f"nsr-simulate: bad input: {exc}", markup=False)
-        sys.exit(3)
-    except Exception as exc:  # noqa: BLE001
-        if debug:
-            console.print_exception()
-        console.print(f"nsr-simulate: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
-        sys.exit(4)
+    body = lambda: _run(console, model, manifest, Path(out_dir), runs, steps, mode, seed, keep, no_plot)  # noqa: E731
+    sys.exit(guarded("nsr-simulate", console, debug, body))
 
 
 def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_plot) -> int:

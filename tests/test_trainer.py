@@ -179,3 +179,13 @@ def test_same_seed_same_model():
         np.testing.assert_array_equal(la.b, lb.b)
     c = train(load_config("linear", None, "default", {"max_rounds": 1, "round_every": 30, "seed": 1}), pair)
     assert not np.array_equal(a.k.export().affine_layers()[0].W, c.k.export().affine_layers()[0].W)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_device_cuda_without_cuda_is_a_usage_error(tmp_path):
+    from click.testing import CliRunner
+
+    from trainer.cli import main as train_cli
+
+    res = CliRunner().invoke(train_cli, ["linear", "--out", str(tmp_path), "--device", "cuda"])
+    assert res.exit_code == 2 and "torch sees no CUDA device" in res.output

@@ -91,16 +91,11 @@ def main(
     except ImportError:
         console.print("nsr-train: needs torch, the 'train' extra: pip install 'nsr[train]'", markup=False)
         sys.exit(2)
-    try:
-        sys.exit(_run(console, cfg, pair, Path(out_dir), resume, quiet))
-    except ValueError as exc:
-        console.print(f"nsr-train: {exc}", markup=False)
-        sys.exit(2)
-    except Exception as exc:  # noqa: BLE001
-        if debug:
-            console.print_exception()
-        console.print(f"nsr-train: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
-        sys.exit(4)
+    from formats.errors import guarded
+    from trainer.config import SettingError
+
+    body = lambda: _run(console, cfg, pair, Path(out_dir), resume, quiet)  # noqa: E731
+    sys.exit(guarded("nsr-train", console, debug, body, usage_errors=(SettingError,)))
 
 
 def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> int:

@@ -11,6 +11,10 @@ import tomllib
 from formats.errors import FormatError
 
 
+class SettingError(ValueError):
+    """Settings that cannot work (exit 2 from nsr-train): no CUDA for --device cuda, an empty cover."""
+
+
 @dataclass
 class TrainConfig:
     case: str = "demo"

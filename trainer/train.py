@@ -31,7 +31,7 @@ from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, check_c2, step_block
 from certifier.cover import AxisGrid, TCover, witnesses
 from formats.network import Affine, Clamp, Network, Relu
-from trainer.config import TrainConfig
+from trainer.config import SettingError, TrainConfig
 from trainer.nets import Net
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
@@ -65,9 +65,9 @@ def resolve_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda: torch sees no CUDA device")
+        raise SettingError("--device cuda: torch sees no CUDA device")
     if name not in ("cpu", "cuda"):
-        raise ValueError(f"--device must be auto, cpu or cuda, got {name!r}")
+        raise SettingError(f"--device must be auto, cpu or cuda, got {name!r}")
     return name
 
 
@@ -131,7 +131,7 @@ class Trainer:
         self.cx = np.concatenate([p[1] for p in parts])
         self.cxh = np.concatenate([p[2] for p in parts])
         if len(self.cx) == 0:
-            raise ValueError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
+            raise SettingError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
         self.ugrid = AxisGrid.over(s.inputs, cfg.input_step)
         self.uc = self.ugrid.all_centres()
         all_blocks = self.tcover.blocks(cfg.chunk_size)
