@@ -16,6 +16,9 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
+import numpy as np
+
+from cases.system import Box
 from certifier.bounds import Bounds
 from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, merge_blocks, step_block
 from certifier.cover import AxisGrid, TCover
@@ -60,11 +63,7 @@ def _steps(loaded: Loaded) -> dict:
     return {"r": tgrid.radius, "rho": ugrid.radius}
 
 
-def _joint(a, b):
-    import numpy as np
-
-    from cases.system import Box
-
+def _joint(a: Box, b: Box) -> Box:
     return Box(np.r_[a.low, b.low], np.r_[a.high, b.high])
 
 
@@ -202,22 +201,28 @@ def run(
         "initial_cover": {**p.s0grid.to_json(), "cells": p.s0grid.size},
         "witnesses": len(p.witnesses),
     }
-    c2 = check_c2(p, opts.chunk_size)
-    checks.append(c2)
-    if not c2.passed and opts.fail_fast:
-        return stop_here()
     blocks = p.tcover.blocks(opts.chunk_size)
-    # Calibrate on the first block, then say how long the rest will take.
+    # Calibrate before the heavy work: one C3 block, and z on one chunk of (initial cell, witness) rows.
     tc = time.perf_counter()
     first = step_block(p, *blocks[0], opts.chunk_size)
     dt = max(time.perf_counter() - tc, 1e-6)
+    rows = min(cost["initial_pairs"], opts.chunk_size)
+    tz = time.perf_counter()
+    if rows:
+        w = p.witnesses[np.arange(rows) % len(p.witnesses)]
+        p.zval(w, np.repeat(p.s0grid.centres(np.zeros((1, p.s0grid.counts.size), dtype=np.int64)), rows, 0))
+    c2_est = (time.perf_counter() - tz) * cost["initial_pairs"] / max(rows, 1)
     workers = opts.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(blocks) - 1)) if len(blocks) > 1 else 1
     if dt * (len(blocks) - 1) < opts.parallel_min_seconds:  # starting worker processes would cost more than it saves
         workers = 1
-    est = dt * (len(blocks) - 1) / workers
+    est = dt * (len(blocks) - 1) / workers + c2_est
     cost["estimated_seconds"] = round(est, 1)
-    say(f"estimated time: {est:.0f} s on {workers} worker(s) ({len(blocks):,} blocks)")
+    say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
+    c2 = check_c2(p, opts.chunk_size)
+    checks.append(c2)
+    if not c2.passed and opts.fail_fast:
+        return stop_here()
     results = [first]
     if progress:
         progress(1, len(blocks), first["stats"]["cells"])
