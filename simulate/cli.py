@@ -55,13 +55,35 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
     t0 = time.perf_counter()
     last = [-1]
 
+    bar = None
+    if console.is_terminal:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TimeRemainingColumn(),
+            console=console,
+            transient=True,
+        )
+        task = bar.add_task("simulating", total=steps)
+        bar.start()
+
     def progress(t, total, alive):
+        if bar is not None:
+            bar.update(task, completed=t, description=f"{alive:,} runs with the source in Xh")
+            return
         tenth = int(10 * t / total)
         if tenth != last[0]:
             last[0] = tenth
             console.print(f"step {t}/{total}: {alive:,} runs with the source still in Xh", markup=False)
 
-    res = simulate(loaded, runs, steps, mode, seed=seed, keep=keep, progress=progress)
+    try:
+        res = simulate(loaded, runs, steps, mode, seed=seed, keep=keep, progress=progress)
+    finally:
+        if bar is not None:
+            bar.stop()
     summary = res.summary(eps)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     summary["model_sha256"] = loaded.model_sha256
