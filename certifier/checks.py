@@ -16,7 +16,7 @@ from cases.audit import audit_system
 from cases.system import System
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
-from certifier.cover import AxisGrid, TCover
+from certifier.cover import AxisGrid, TCover, witnesses
 from certifier.load import Loaded, with_spec
 from formats.model import clamp_range
 from formats.network import Network
@@ -71,6 +71,43 @@ class Problem:
     s0grid: AxisGrid
     r0: float
     witnesses: np.ndarray
+
+    @staticmethod
+    def over(
+        target: System,
+        source: System,
+        z: Network,
+        k: Network,
+        Lz: float,
+        LK: float,
+        eps: float,
+        delta: float,
+        state_step: float,
+        input_step: float,
+        initial_step: float,
+        witness_step: float | None,
+        witness_points=None,
+    ) -> Problem:
+        """The covers of the spec for these systems and steps (used by the certifier and the trainer)."""
+        ugrid = AxisGrid.over(source.inputs, input_step)
+        s0grid = AxisGrid.over(source.initial, initial_step)
+        return Problem(
+            target=target,
+            source=source,
+            z=z,
+            k=k,
+            Lz=Lz,
+            LK=LK,
+            eps=eps,
+            delta=delta,
+            tcover=TCover(target, source, state_step, eps),
+            ugrid=ugrid,
+            ucentres=ugrid.all_centres(),
+            rho=ugrid.radius,
+            s0grid=s0grid,
+            r0=s0grid.radius,
+            witnesses=witnesses(target.initial, witness_step, witness_points),
+        )
 
     def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
@@ -190,6 +227,35 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
 # --------------------------------------------------------------------------------------------- C2
 
 
+def best_witnesses(p: Problem, c: np.ndarray, wper: int, hw: np.ndarray | None = None):
+    """For initial-cell centres ``c``: the best witness margin min(mz, mh) and its index, whether some
+    witness relates the centre itself, and whether some witness passes with mh == 0 exactly (allowed).
+
+    mz = z(x0, c) - L_z r' - delta must be > 0; mh = eps - delta - ||h(x0) - hh(c)|| - L_hh r' >= 0."""
+    W = p.witnesses
+    hw = p.target.output(W, np) if hw is None else hw
+    hc = p.source.output(c, np)
+    best = np.full(len(c), -np.inf)
+    best_w = np.zeros(len(c), dtype=np.int64)
+    centre_ok = np.zeros(len(c), dtype=bool)
+    exact = np.zeros(len(c), dtype=bool)
+    for w0 in range(0, len(W), wper):
+        Wc = W[w0 : w0 + wper]
+        z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
+        err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
+        mz = z - M.initial_z_radius(p) - M.delta(p)
+        mh = p.eps - M.delta(p) - err - p.source.lipschitz.h * p.r0
+        score = np.minimum(mz, mh)
+        j = np.argmax(score, axis=1)
+        sc = score[np.arange(len(c)), j]
+        better = sc > best
+        best = np.where(better, sc, best)
+        best_w = np.where(better, w0 + j, best_w)
+        centre_ok |= np.any((z >= 0) & (err <= p.eps), axis=1)
+        exact |= np.any((mz > 0) & (mh == 0), axis=1)
+    return best, best_w, centre_ok, exact
+
+
 def check_c2(p: Problem, chunk: int) -> CheckResult:
     """Every Xh0-cell has a witness x0 in X0 related to all of it.
 
@@ -200,7 +266,6 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     n_cells = grid.size
     W = p.witnesses
     hw = p.target.output(W, np)
-    Lhh = p.source.lipschitz.h
     wper = max(1, min(len(W), chunk))
     cper = max(1, chunk // wper)
     counts = {"failed": 0, "violated": 0}
@@ -209,25 +274,7 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     for s in range(0, n_cells, cper):
         ids = np.arange(s, min(s + cper, n_cells), dtype=np.int64)
         c = grid.centres(np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
-        hc = p.source.output(c, np)
-        best = np.full(len(c), -np.inf)
-        best_w = np.zeros(len(c), dtype=np.int64)
-        centre_ok = np.zeros(len(c), dtype=bool)
-        exact = np.zeros(len(c), dtype=bool)  # some witness passes with mh == 0 exactly (allowed)
-        for w0 in range(0, len(W), wper):
-            Wc = W[w0 : w0 + wper]
-            z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
-            err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
-            mz = z - M.initial_z_radius(p) - M.delta(p)  # must be > 0
-            mh = p.eps - M.delta(p) - err - Lhh * p.r0  # must be >= 0
-            score = np.minimum(mz, mh)
-            j = np.argmax(score, axis=1)
-            sc = score[np.arange(len(c)), j]
-            better = sc > best
-            best = np.where(better, sc, best)
-            best_w = np.where(better, w0 + j, best_w)
-            centre_ok |= np.any((z >= 0) & (err <= p.eps), axis=1)
-            exact |= np.any((mz > 0) & (mh == 0), axis=1)
+        best, best_w, centre_ok, exact = best_witnesses(p, c, wper, hw)
         failed = ~(best > 0) & ~exact
         viol = failed & ~centre_ok
         counts["failed"] += int(failed.sum())
@@ -438,4 +485,14 @@ def c3_result(merged: dict) -> CheckResult:
     return res
 
 
-__all__ = ["CheckResult", "Problem", "c3_result", "check_c0", "check_c1", "check_c2", "merge_blocks", "step_block"]
+__all__ = [
+    "CheckResult",
+    "Problem",
+    "best_witnesses",
+    "c3_result",
+    "check_c0",
+    "check_c1",
+    "check_c2",
+    "merge_blocks",
+    "step_block",
+]

@@ -79,32 +79,25 @@ def _worker_init(model_bytes: bytes, manifest_obj: dict, manifest_name: str, zb_
     m = parse_manifest(manifest_obj, manifest_name)
     z, k, _dims, _meta = parse_model(model_bytes)
     pair = cases.load(m.case, m.constants or None)
-    _WORKER["p"] = _problem(m, pair, z, k, zb_used, kb_used)
+    _WORKER["p"] = build_problem(m, pair, z, k, zb_used, kb_used)
 
 
-def _problem(m, pair, z, k, Lz, LK) -> Problem:
-    from certifier.cover import witnesses
-
-    target = with_spec(pair.target, m.target)
-    source = with_spec(pair.source, m.source)
-    ugrid = AxisGrid.over(source.inputs, m.grid.input_step)
-    s0grid = AxisGrid.over(source.initial, m.grid.initial_step)
-    return Problem(
-        target=target,
-        source=source,
-        z=z,
-        k=k,
-        Lz=Lz,
-        LK=LK,
-        eps=m.epsilon,
-        delta=m.delta,
-        tcover=TCover(target, source, m.grid.state_step, m.epsilon),
-        ugrid=ugrid,
-        ucentres=ugrid.all_centres(),
-        rho=ugrid.radius,
-        s0grid=s0grid,
-        r0=s0grid.radius,
-        witnesses=witnesses(target.initial, m.grid.witness_step, m.grid.witness_points),
+def build_problem(m, pair, z, k, Lz, LK) -> Problem:
+    g = m.grid
+    return Problem.over(
+        with_spec(pair.target, m.target),
+        with_spec(pair.source, m.source),
+        z,
+        k,
+        Lz,
+        LK,
+        m.epsilon,
+        m.delta,
+        g.state_step,
+        g.input_step,
+        g.initial_step,
+        g.witness_step,
+        g.witness_points,
     )
 
 
@@ -139,7 +132,7 @@ def cost_of(loaded: Loaded) -> dict:
 
 def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> tuple[Problem, dict]:
     m = loaded.manifest
-    p = _problem(m, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
+    p = build_problem(m, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
     return p, cost_of(loaded)
 
 

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from certifier.bounds import lipschitz_bounds
-from certifier.cover import AxisGrid, witnesses
+from certifier.checks import best_witnesses
+from certifier.engine import build_problem
 from certifier.load import Loaded, with_spec
 
 INPUT_MODES = ("controller", "random", "adversarial")
@@ -88,23 +89,19 @@ class Session:
 
 def initial_witnesses(loaded: Loaded, xh0: np.ndarray) -> np.ndarray:
     """For each source initial state, the witness C2 relates to its initial cell (best margin)."""
-    m = loaded.manifest
-    target = with_spec(loaded.pair.target, m.target)
-    source = with_spec(loaded.pair.source, m.source)
-    grid = AxisGrid.over(source.initial, m.grid.initial_step)
-    W = witnesses(target.initial, m.grid.witness_step, m.grid.witness_points)
-    Lz = lipschitz_bounds(loaded.z).used
+    p = build_problem(
+        loaded.manifest,
+        loaded.pair,
+        loaded.z,
+        loaded.k,
+        lipschitz_bounds(loaded.z).used,
+        lipschitz_bounds(loaded.k).used,
+    )
+    grid = p.s0grid
     idx = np.clip(np.floor((xh0 - grid.low) / grid.steps).astype(np.int64), 0, grid.counts - 1)
     cells, inverse = np.unique(idx, axis=0, return_inverse=True)
-    centres = grid.centres(cells)
-    hw = target.output(W, np)
-    best = np.zeros(len(cells), dtype=np.int64)
-    for i, c in enumerate(centres):
-        z = loaded.z.forward(np.concatenate([W, np.repeat(c[None], len(W), 0)], 1))[:, 0]
-        err = np.max(np.abs(hw - source.output(c[None], np)), axis=1)
-        score = np.minimum(z - Lz * grid.radius, m.epsilon - err - source.lipschitz.h * grid.radius)
-        best[i] = int(np.argmax(score))
-    return W[best[inverse.reshape(-1)]]
+    _, best_w, _, _ = best_witnesses(p, grid.centres(cells), max(1, len(p.witnesses)))
+    return p.witnesses[best_w[inverse.reshape(-1)]]
 
 
 def simulate(

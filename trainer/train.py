@@ -29,7 +29,6 @@ import torch
 from cases.system import Pair
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, check_c2, step_block
-from certifier.cover import AxisGrid, TCover, witnesses
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
 from trainer.nets import Net
@@ -115,7 +114,22 @@ class Trainer:
         self.k.to(self.device)
         self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
         self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
-        self.tcover = TCover(t, s, cfg.state_step, cfg.epsilon)
+        # The certifier's own covers; each round checks them with the current networks swapped in.
+        self.problem = Problem.over(
+            t,
+            s,
+            None,
+            None,
+            0.0,
+            0.0,
+            cfg.epsilon,
+            cfg.delta,
+            cfg.state_step,
+            cfg.input_step,
+            cfg.initial_step,
+            cfg.initial_step,
+        )
+        self.tcover = self.problem.tcover
         blocks = self.tcover.blocks(65536)
         order = (
             self.rng.permutation(len(blocks)) if self.tcover.candidates > MAX_TRAIN_CELLS else np.arange(len(blocks))
@@ -132,8 +146,8 @@ class Trainer:
         self.cxh = np.concatenate([p[2] for p in parts])
         if len(self.cx) == 0:
             raise SettingError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
-        self.ugrid = AxisGrid.over(s.inputs, cfg.input_step)
-        self.uc = self.ugrid.all_centres()
+        self.ugrid = self.problem.ugrid
+        self.uc = self.problem.ucentres
         all_blocks = self.tcover.blocks(cfg.chunk_size)
         per_block = max(1, self.tcover.candidates // max(len(all_blocks), 1)) * len(self.uc)
         limit = max(1, MAX_ROUND_PAIRS // per_block)
@@ -143,9 +157,9 @@ class Trainer:
             else [all_blocks[i] for i in sorted(self.rng.choice(len(all_blocks), limit, replace=False))]
         )
         self.round_complete = len(self.round_blocks) == len(all_blocks)
-        self.s0 = AxisGrid.over(s.initial, cfg.initial_step)
+        self.s0 = self.problem.s0grid
         self.s0c = self.s0.all_centres()
-        self.w = witnesses(t.initial, cfg.initial_step, None)
+        self.w = self.problem.witnesses
         # For each initial cell the witness whose output is nearest (the one C2 will most likely use).
         hw, hc = t.output(self.w, np), s.output(self.s0c, np)
         best = [int(np.argmin(np.max(np.abs(hw - hc[i]), axis=1))) for i in range(len(hc))]
@@ -242,23 +256,7 @@ class Trainer:
         slack = t.lipschitz.h * t.lipschitz.x * self.r + s.lipschitz.h * (
             s.lipschitz.x * self.r + s.lipschitz.u * self.rho_j
         )
-        p = Problem(
-            t,
-            s,
-            z,
-            k,
-            zb.used,
-            kb.used,
-            cfg.epsilon,
-            cfg.delta,
-            self.tcover,
-            self.ugrid,
-            self.uc,
-            self.rho_j,
-            self.s0,
-            self.r0,
-            self.w,
-        )
+        p = dataclasses.replace(self.problem, z=z, k=k, Lz=zb.used, LK=kb.used)
         c2 = check_c2(p, cfg.chunk_size)
         failed, pairs, fails = 0, 0, []
         for a, b in self.round_blocks:
