@@ -6,6 +6,17 @@ No torch here: dynamics take the array module as an argument.
 """
 
 from cases.registry import BUILTIN, CaseError, load, source_sha256
-from cases.system import Box, Lipschitz, Pair, System, projection
+from cases.system import Box, Lipschitz, Pair, Projection, System, projection
 
-__all__ = ["BUILTIN", "Box", "CaseError", "Lipschitz", "Pair", "System", "load", "projection", "source_sha256"]
+__all__ = [
+    "BUILTIN",
+    "Box",
+    "CaseError",
+    "Lipschitz",
+    "Pair",
+    "Projection",
+    "System",
+    "load",
+    "projection",
+    "source_sha256",
+]

@@ -33,16 +33,35 @@ class ConstantAudit:
     point_b: dict
 
     @property
+    def nonfinite(self) -> bool:
+        """The function gave NaN or an infinity at a sampled point: no finite constant can hold."""
+        return not np.isfinite(self.observed)
+
+    @property
     def refuted(self) -> bool:
-        return self.observed > self.declared * (1.0 + REFUTE_RTOL) + 1e-12
+        return self.nonfinite or self.observed > self.declared * (1.0 + REFUTE_RTOL) + 1e-12
+
+    def finding(self) -> str:
+        """One line saying what refutes the constant."""
+        if self.nonfinite:
+            what = "h" if self.name == "L_h" else "f"
+            return (
+                f"declared {self.name} = {self.declared!r} cannot hold: {what} is not finite (NaN or infinite) at "
+                f"{self.point_a} or {self.point_b}"
+            )
+        return (
+            f"declared {self.name} = {self.declared!r} is wrong: the ratio at {self.point_a} and {self.point_b} "
+            f"is {self.observed:.6g}"
+        )
 
     def to_json(self) -> dict:
         return {
             "system": self.system,
             "constant": self.name,
             "declared": self.declared,
-            "observed": self.observed,
+            "observed": self.observed if np.isfinite(self.observed) else None,
             "refuted": self.refuted,
+            "nonfinite": self.nonfinite,
             "point_a": self.point_a,
             "point_b": self.point_b,
         }
@@ -72,11 +91,13 @@ def _ratios(kind: str, sys: System, a: np.ndarray, b: np.ndarray, u: np.ndarray,
         fa, fb = sys.output(a, np), sys.output(b, np)
         den = _norm(a - b)
     eps = np.finfo(np.float64).eps
-    num = _norm(fa - fb) - 2 * ULPS * eps * np.maximum(_norm(fa), _norm(fb))
-    den = den * (1 + 4 * eps)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(all="ignore"):
+        num = _norm(fa - fb) - 2 * ULPS * eps * np.maximum(_norm(fa), _norm(fb))
+        den = den * (1 + 4 * eps)
         r = np.where(den > 0, np.maximum(num, 0.0) / den, 0.0)
-    return np.nan_to_num(r, nan=0.0, posinf=0.0)
+    # A non-finite value of f or h is a finding (no finite constant holds there), never a ratio of 0.
+    finite = np.all(np.isfinite(fa), axis=-1) & np.all(np.isfinite(fb), axis=-1)
+    return np.where(finite, r, np.inf)
 
 
 def _corner_biased(box: Box, rng, count: int) -> np.ndarray:

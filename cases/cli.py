@@ -24,17 +24,26 @@ from rich.table import Table
 @click.option("--rounds", type=click.IntRange(min=0), default=120, show_default=True, help="Local-search rounds.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
-def main(case, constants, samples, rounds, seed, as_json):
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+def main(case, constants, samples, rounds, seed, as_json, debug):
     """Audit the declared Lipschitz constants of CASE (a built-in name, module:attr or file.py:attr)."""
-    import cases
-    from cases.audit import audit_pair
+    from formats.errors import guarded
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)
+    sys.exit(
+        guarded("nsr-audit", console, debug, lambda: _run(console, case, constants, samples, rounds, seed, as_json))
+    )
+
+
+def _run(console, case, constants, samples, rounds, seed, as_json) -> int:
+    import cases
+    from cases.audit import audit_pair
+    from formats.errors import FormatError
+
     try:
         pair = cases.load(case, constants)
     except cases.CaseError as exc:
-        console.print(f"nsr-audit: bad input: {exc}", markup=False)
-        sys.exit(3)
+        raise FormatError("case", None, str(exc)) from None
     results = audit_pair(pair, samples=samples, rounds=rounds, seed=seed)
     if as_json:
         click.echo(json.dumps([r.to_json() for r in results], indent=2))
@@ -47,18 +56,16 @@ def main(case, constants, samples, rounds, seed, as_json):
             r.system,
             r.name,
             f"{r.declared:g}",
-            f"{r.observed:.6g}",
+            f"{r.observed:.6g}" if not r.nonfinite else "non-finite",
             where,
             "[red]REFUTED[/red]" if r.refuted else "not refuted",
         )
     console.print(table)
     refuted = [r for r in results if r.refuted]
     for r in refuted:
-        console.print(
-            f"{r.system} {r.name} = {r.declared:g} is wrong: ratio {r.observed:.6g} between {r.point_a} and {r.point_b}",
-            markup=False,
-        )
-    sys.exit(1 if refuted else 0)
+        console.print(f"{r.system}: {r.finding()}", markup=False)
+    console.print(f"nsr-audit: {len(refuted)} of {len(results)} declared constants refuted", markup=False)
+    return 1 if refuted else 0
 
 
 if __name__ == "__main__":

@@ -89,7 +89,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0,)),
         lipschitz=consts["target"],
         output_dim=1,
-        output_coords=(0,),
         state_names=("h1", "h2"),
         input_names=("u",),
     )
@@ -102,7 +101,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0,)),
         lipschitz=consts["source"],
         output_dim=1,
-        output_coords=(0,),
         state_names=("hh",),
         input_names=("uh",),
     )

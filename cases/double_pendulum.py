@@ -76,7 +76,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0, 1)),
         lipschitz=consts["target"],
         output_dim=2,
-        output_coords=(0, 1),
         state_names=("th1", "w1", "th2", "w2"),
         input_names=("u1", "u2"),
     )
@@ -89,7 +88,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0, 1)),
         lipschitz=consts["source"],
         output_dim=2,
-        output_coords=(0, 1),
         state_names=("th", "w"),
         input_names=("uh",),
     )

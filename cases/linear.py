@@ -63,7 +63,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0,)),
         lipschitz=consts["target"],
         output_dim=1,
-        output_coords=(0,),
         state_names=("p", "q"),
         input_names=("u",),
     )
@@ -76,7 +75,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0,)),
         lipschitz=consts["source"],
         output_dim=1,
-        output_coords=(0,),
         state_names=("xh",),
         input_names=("uh",),
     )

@@ -90,11 +90,27 @@ class Lipschitz:
 
 
 @dataclass(frozen=True)
+class Projection:
+    """The output map ``x -> x[:, coords]``, as a type: the certifier may enumerate only the cells near
+    the relation for it, because the coordinates and the function cannot disagree (both come from
+    ``coords``). A hand-written ``output_fn`` always gets the full, filtered cover."""
+
+    coords: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        coords = tuple(int(c) for c in self.coords)
+        object.__setattr__(self, "coords", coords)
+
+    def __call__(self, x: Any, xp: ArrayModule) -> Any:
+        return x[:, list(self.coords)]
+
+
+@dataclass(frozen=True)
 class System:
     """One discrete-time control system with declared Lipschitz constants.
 
-    ``output_coords`` is set when the output map is a coordinate projection ``h(x) = x[:, coords]``;
-    the certifier then enumerates only the cells near the relation instead of filtering a full grid.
+    ``output_fn`` is a function ``(x, xp) -> y`` or a :class:`Projection`; for a projection the
+    certifier enumerates only the cells near the relation instead of filtering a full grid.
     """
 
     name: str
@@ -102,10 +118,9 @@ class System:
     initial: Box
     inputs: Box
     step_fn: StepFn
-    output_fn: OutputFn
+    output_fn: OutputFn | Projection
     lipschitz: Lipschitz
     output_dim: int
-    output_coords: tuple[int, ...] | None = None
     state_names: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
 
@@ -114,8 +129,19 @@ class System:
             raise ValueError(f"{self.name}: initial set has dim {self.initial.dim}, states {self.states.dim}")
         if not self.states.contains(self.initial):
             raise ValueError(f"{self.name}: initial set must lie inside the state set")
-        if self.output_coords is not None and len(self.output_coords) != self.output_dim:
-            raise ValueError(f"{self.name}: output_coords must have output_dim entries")
+        if isinstance(self.output_fn, Projection):
+            c = self.output_fn.coords
+            if len(c) != self.output_dim:
+                raise ValueError(
+                    f"{self.name}: the projection has {len(c)} coordinates, output_dim is {self.output_dim}"
+                )
+            if len(set(c)) != len(c) or not all(0 <= i < self.n for i in c):
+                raise ValueError(f"{self.name}: projection coordinates {c} must be distinct and in 0..{self.n - 1}")
+
+    @property
+    def output_coords(self) -> tuple[int, ...] | None:
+        """The projected coordinates when the output is a :class:`Projection` (derived, never declared)."""
+        return self.output_fn.coords if isinstance(self.output_fn, Projection) else None
 
     @property
     def n(self) -> int:
@@ -138,14 +164,9 @@ class System:
         return self.output_fn(x, xp)
 
 
-def projection(coords: tuple[int, ...]) -> OutputFn:
+def projection(coords: tuple[int, ...]) -> Projection:
     """The output map ``x -> x[:, coords]`` (Lipschitz constant 1 in the infinity norm)."""
-    idx = list(coords)
-
-    def output(x: Any, xp: ArrayModule) -> Any:
-        return x[:, idx]
-
-    return output
+    return Projection(tuple(coords))
 
 
 @dataclass(frozen=True)

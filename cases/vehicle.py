@@ -82,7 +82,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0, 1)),
         lipschitz=consts["target"],
         output_dim=2,
-        output_coords=(0, 1),
         state_names=("x1", "x2", "delta", "v", "psi"),
         input_names=("u1", "u2"),
     )
@@ -95,7 +94,6 @@ def make(constants: str = "sound") -> Pair:
         output_fn=projection((0, 1)),
         lipschitz=consts["source"],
         output_dim=2,
-        output_coords=(0, 1),
         state_names=("xh1", "xh2", "xh3"),
         input_names=("uh",),
     )

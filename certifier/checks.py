@@ -8,6 +8,7 @@ radius-free version already fails at a centre that is itself a genuine counterex
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,6 +19,7 @@ from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
 from certifier.cover import AxisGrid, TCover, witnesses
 from certifier.load import Loaded, with_spec
+from certifier.rounding import Rounding, network_rounding
 from formats.model import clamp_range
 from formats.network import Network
 
@@ -71,6 +73,15 @@ class Problem:
     s0grid: AxisGrid
     r0: float
     witnesses: np.ndarray
+    rounding: Rounding
+
+    @property
+    def z_error(self) -> float:
+        return self.rounding.z_error
+
+    @property
+    def k_error(self) -> float:
+        return self.rounding.k_error
 
     @staticmethod
     def over(
@@ -88,9 +99,11 @@ class Problem:
         witness_step: float | None,
         witness_points=None,
     ) -> Problem:
-        """The covers of the spec for these systems and steps (used by the certifier and the trainer)."""
+        """The covers of the spec for these systems and steps (used by the certifier and the trainer),
+        and the networks' rounding bounds on the boxes the checks use (FormatError when out of range)."""
         ugrid = AxisGrid.over(source.inputs, input_step)
         s0grid = AxisGrid.over(source.initial, initial_step)
+        tcover = TCover(target, source, state_step, eps)
         return Problem(
             target=target,
             source=source,
@@ -100,17 +113,33 @@ class Problem:
             LK=LK,
             eps=eps,
             delta=delta,
-            tcover=TCover(target, source, state_step, eps),
+            tcover=tcover,
             ugrid=ugrid,
             ucentres=ugrid.all_centres(),
             rho=ugrid.radius,
             s0grid=s0grid,
             r0=s0grid.radius,
             witnesses=witnesses(target.initial, witness_step, witness_points),
+            rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, ugrid.radius, delta)),
         )
+
+    def with_networks(self, z: Network, k: Network, Lz: float, LK: float) -> Problem:
+        """The same covers with other networks (the trainer's rounds); rounding bounds recomputed."""
+        reach = _source_reach(self.source, self.tcover.r, self.rho, self.delta)
+        rounding = network_rounding(z, k, self.target, self.source, reach)
+        return dataclasses.replace(self, z=z, k=k, Lz=Lz, LK=LK, rounding=rounding)
 
     def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
+
+
+def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
+    """How far outside Xh a source successor that is not exempt, and its box, can reach: 2 rho_hat + 2 delta
+    (with room for rounding). z is compared there, so its rounding bound must cover it."""
+    rhoh = source.lipschitz.x * r + source.lipschitz.u * rho
+    return 2.0 * (rhoh + delta) * (1 + 1e-6) + 1e-9 * (
+        1.0 + float(np.max(np.abs(source.states.high - source.states.low)))
+    )
 
 
 # --------------------------------------------------------------------------------------------- C0
@@ -120,9 +149,8 @@ def check_c0(loaded: Loaded, problem_steps: dict) -> tuple[CheckResult, Bounds, 
     """Recompute L_z and L_K; check the output slack of the smallest cells."""
     m = loaded.manifest
     zb, kb = lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
-    t, s = m.target.lipschitz, m.source.lipschitz
     r, rho = problem_steps["r"], problem_steps["rho"]
-    slack_used = t.h * t.x * r + s.h * (s.x * r + s.u * rho)
+    slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, r, rho)
     res = CheckResult("C0", "static: network bounds and output slack", True)
     res.details = {
         "L_z": zb.to_json(),
@@ -135,7 +163,7 @@ def check_c0(loaded: Loaded, problem_steps: dict) -> tuple[CheckResult, Bounds, 
     if not slack_used < m.epsilon:
         res.passed = False
         res.reasons.append(
-            f"the smallest cells leave no output slack: L_h L_x r + L_hh (L_xh r + L_uh rho) = {slack_used:.6g} >= epsilon = {m.epsilon:g}"
+            f"the smallest cells leave no output slack: L_h L_x r + L_hh (L_xh r + L_uh rho) = {slack_used!r} >= epsilon = {m.epsilon!r}"
         )
     for key, bound in (("L_z", zb), ("L_K", kb)):
         claim = m.claims.get(key)
@@ -159,10 +187,15 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
         fail(
             f"model sha256 {loaded.model_sha256} does not match the manifest's {m.model_sha256}: the certificate is for other weights"
         )
-    if loaded.case_sha256 != m.source_sha256:
+    if loaded.case_sha256 != m.source_sha256 or pair is None:
         fail(
-            f"case file sha256 {loaded.case_sha256} does not match the manifest's {m.source_sha256}: the certificate is for other dynamics"
+            f"case file {loaded.case_file} has sha256 {loaded.case_sha256}, the manifest pins {m.source_sha256}: "
+            "the certificate is for other dynamics (the file was not executed)"
         )
+    if pair is None:
+        res.passed = False
+        res.details = {"model_sha256": loaded.model_sha256, "case_sha256": loaded.case_sha256}
+        return res
     n, nh, mh, mt = pair.target.n, pair.source.n, pair.source.m, pair.target.m
     want = {"x": n, "x_hat": nh, "u_hat": mh}
     for name, d in want.items():
@@ -186,7 +219,7 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
             declared = getattr(sys.lipschitz, key)
             given = getattr(spec.lipschitz, key)
             if given < declared:
-                fail(f"systems.{label}.lipschitz.{key} = {given:g} is below the case's declared {declared:g}")
+                fail(f"systems.{label}.lipschitz.{key} = {given!r} is below the case's declared {declared!r}")
     if res.reasons:  # dimensions or boxes wrong: nothing below is meaningful
         res.passed = False
         return res
@@ -215,10 +248,7 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
         for a in audit_system(with_spec(sys, spec), samples=audit_samples, seed=0 if label == "target" else 10):
             audits.append({"system": label, **a.to_json()})
             if a.refuted:
-                fail(
-                    f"systems.{label}.lipschitz: declared {a.name} = {a.declared:g} is wrong: the ratio at "
-                    f"{a.point_a} and {a.point_b} is {a.observed:.6g}"
-                )
+                fail(f"systems.{label}.lipschitz: {a.finding()}")
     res.details = {"audit": audits, "model_sha256": loaded.model_sha256, "case_sha256": loaded.case_sha256}
     res.passed = not res.reasons
     return res
@@ -229,31 +259,46 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
 
 def best_witnesses(p: Problem, c: np.ndarray, wper: int, hw: np.ndarray | None = None):
     """For initial-cell centres ``c``: the best witness margin min(mz, mh) and its index, whether some
-    witness relates the centre itself, and whether some witness passes with mh == 0 exactly (allowed).
+    witness relates the centre itself, whether some witness passes with mh == 0 exactly (allowed), and
+    how many (cell, witness) evaluations met a non-finite value (each fails).
 
-    mz = z(x0, c) - L_z r' - delta must be > 0; mh = eps - delta - ||h(x0) - hh(c)|| - L_hh r' >= 0."""
+    mz = z(x0, c) - L_z r' - delta (- rounding) must be > 0;
+    mh = eps - delta - ||h(x0) - hh(c)|| - L_hh r' (- rounding) >= 0."""
     W = p.witnesses
     hw = p.target.output(W, np) if hw is None else hw
     hc = p.source.output(c, np)
+    w_round = M.case_rounding(hw, W)  # per witness
+    c_round = M.case_rounding(hc, c)  # per cell
     best = np.full(len(c), -np.inf)
     best_w = np.zeros(len(c), dtype=np.int64)
     centre_ok = np.zeros(len(c), dtype=bool)
     exact = np.zeros(len(c), dtype=bool)
+    nonfinite = 0
+    zr, hr, dl = M.initial_z_radius(p), M.initial_output_radius(p), M.delta(p)
     for w0 in range(0, len(W), wper):
         Wc = W[w0 : w0 + wper]
         z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
         err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
-        mz = z - M.initial_z_radius(p) - M.delta(p)
-        mh = p.eps - M.delta(p) - err - p.source.lipschitz.h * p.r0
-        score = np.minimum(mz, mh)
+        mz = z - zr - dl - M.arithmetic(z, zr, dl)
+        mh = (
+            p.eps
+            - dl
+            - err
+            - hr
+            - (w_round[None, w0 : w0 + wper] + c_round[:, None])
+            - M.arithmetic(p.eps, dl, err, hr)
+        )
+        bad = ~np.isfinite(z) | ~np.isfinite(err)
+        nonfinite += int(bad.sum())
+        score = np.where(bad, -np.inf, np.minimum(mz, mh))
         j = np.argmax(score, axis=1)
         sc = score[np.arange(len(c)), j]
         better = sc > best
         best = np.where(better, sc, best)
         best_w = np.where(better, w0 + j, best_w)
-        centre_ok |= np.any((z >= 0) & (err <= p.eps), axis=1)
-        exact |= np.any((mz > 0) & (mh == 0), axis=1)
-    return best, best_w, centre_ok, exact
+        centre_ok |= np.any(~bad & (z >= 0) & (err <= p.eps), axis=1)
+        exact |= np.any(~bad & (mz > 0) & (mh == 0), axis=1)
+    return best, best_w, centre_ok, exact, nonfinite
 
 
 def check_c2(p: Problem, chunk: int) -> CheckResult:
@@ -268,13 +313,14 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     hw = p.target.output(W, np)
     wper = max(1, min(len(W), chunk))
     cper = max(1, chunk // wper)
-    counts = {"failed": 0, "violated": 0}
+    counts = {"failed": 0, "violated": 0, "nonfinite": 0}
     lowest = np.inf
     worst: dict[str, list] = {}
     for s in range(0, n_cells, cper):
         ids = np.arange(s, min(s + cper, n_cells), dtype=np.int64)
         c = grid.centres(np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
-        best, best_w, centre_ok, exact = best_witnesses(p, c, wper, hw)
+        best, best_w, centre_ok, exact, nf = best_witnesses(p, c, wper, hw)
+        counts["nonfinite"] += nf
         failed = ~(best > 0) & ~exact
         viol = failed & ~centre_ok
         counts["failed"] += int(failed.sum())
@@ -304,11 +350,17 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
         "failed": counts["failed"],
         "violated": counts["violated"],
         "inconclusive": counts["failed"] - counts["violated"],
+        "nonfinite": counts["nonfinite"],
     }
     res.margins = {"min_best_witness_margin": None if not np.isfinite(lowest) else lowest}
     res.worst = {
         "initial": {g: [{k: v for k, v in r.items() if k != "key"} for r in rows] for g, rows in worst.items() if rows}
     }
+    if counts["nonfinite"]:
+        res.passed = False
+        res.reasons.append(
+            f"{counts['nonfinite']} (initial cell, witness) evaluations gave NaN or infinite values (z or the outputs)"
+        )
     if counts["failed"]:
         res.passed = False
         res.reasons.append(
@@ -351,15 +403,22 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
     t, s = p.target, p.source
     dl = M.delta(p)
     zc = p.zval(X, XH)
-    out = zc + M.out_radius(p, r) < -dl
+    cerr = np.max(np.abs(t.output(X, np) - s.output(XH, np)), axis=1)
+    # A non-finite z or output at a centre fails (such a cell is never out: it is checked in full too).
+    st["nonfinite"] += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
+    zr = M.out_radius(p, r)
+    out = np.isfinite(zc) & (zc + zr + M.arithmetic(zc, zr, dl) < -dl)
     st["out_cells"] = int(out.sum())
     act = np.nonzero(~out)[0]
     st["active_cells"] = len(act)
     J = len(p.ucentres)
     _kappa, rho, rhoh = M.step_radii(p, r)
     zrad = M.successor_z_radius(p, rho, rhoh)
-    Xl, Xh_ = t.states.low, t.states.high
-    Sl, Sh = s.states.low, s.states.high
+    orad = M.successor_output_radius(p, rho, rhoh)
+    exrad = M.exemption_radius(p, rhoh)
+    Lh, Lhh, Lz = t.lipschitz.h, s.lipschitz.h, p.Lz
+    X_low, X_high = t.states.low, t.states.high
+    S_low, S_high = s.states.low, s.states.high
     per = max(1, chunk // J)
     for a0 in range(0, len(act), per):
         rows = act[a0 : a0 + per]
@@ -369,27 +428,57 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         k = p.k.forward(np.concatenate([x, xh, uh], axis=1))
         y = t.step(x, k, np)
         yh = s.step(xh, uh, np)
-        exempt = np.any((yh + rhoh + dl < Sl) | (yh - rhoh - dl > Sh), axis=1)
+        y_round = M.case_rounding(y, x, k)
+        yh_round = M.case_rounding(yh, xh, uh)
+        # Exempt only when the whole box B(yh, rho_hat) misses Xh with margin, and yh is finite (an
+        # infinite or NaN source successor is a failure, never "left the domain").
+        beyond = np.max(np.maximum(S_low - yh, yh - S_high), axis=1)
+        exempt = np.all(np.isfinite(yh), axis=1) & (
+            beyond
+            > exrad
+            + yh_round
+            + M.arithmetic(beyond, exrad, np.max(np.abs(yh), axis=1), np.max(np.abs(S_low) + np.abs(S_high)))
+        )
         live = ~exempt
         st["pairs"] += len(ci)
         st["exempt"] += int(exempt.sum())
         if not live.any():
             continue
-        ci, uj, x, xh, y, yh = ci[live], uj[live], x[live], xh[live], y[live], yh[live]
-        room = np.minimum(y - Xl, Xh_ - y)
-        mb = np.min(room, axis=1) - rho - dl
-        err = np.max(np.abs(t.output(y, np) - s.output(yh, np)), axis=1)
-        mc = p.eps - dl - err - t.lipschitz.h * rho - s.lipschitz.h * rhoh
+        ci, uj, x, xh, k, y, yh = ci[live], uj[live], x[live], xh[live], k[live], y[live], yh[live]
+        y_round, yh_round = y_round[live], yh_round[live]
+        finite_k = np.all(np.isfinite(k), axis=1)
+        finite_y, finite_yh = np.all(np.isfinite(y), axis=1), np.all(np.isfinite(yh), axis=1)
+        room = np.min(np.minimum(y - X_low, X_high - y), axis=1)
+        mb = (
+            room
+            - rho
+            - dl
+            - y_round
+            - M.arithmetic(room, rho, dl, np.max(np.abs(y), axis=1), np.max(np.abs(X_low) + np.abs(X_high)))
+        )
+        mb = np.where(finite_k & finite_y, mb, np.nan)
+        hy, hyh = t.output(y, np), s.output(yh, np)
+        err = np.max(np.abs(hy - hyh), axis=1)
+        out_round = M.case_rounding(hy, y) + Lh * y_round + M.case_rounding(hyh, yh) + Lhh * yh_round
+        mc = (
+            p.eps
+            - dl
+            - err
+            - orad
+            - out_round
+            - M.arithmetic(p.eps, dl, err, orad, np.max(np.abs(hy), axis=1), np.max(np.abs(hyh), axis=1))
+        )
+        mc = np.where(finite_k & finite_y & finite_yh & np.isfinite(err), mc, np.nan)
         zy = p.zval(y, yh)
-        md = zy - zrad - dl
+        md = zy - zrad - dl - Lz * np.maximum(y_round, yh_round) - M.arithmetic(zy, zrad, dl)
+        md = np.where(finite_k & np.isfinite(zy), md, np.nan)
         # A genuine counterexample: the centre pair is in R, its source successor stays in Xh and
         # the radius-free check fails there.
-        cerr = np.max(np.abs(t.output(x, np) - s.output(xh, np)), axis=1)
-        genuine = (zc[ci] >= 0) & (cerr <= p.eps) & np.all((yh >= Sl) & (yh <= Sh), axis=1)
-        # Written so that NaN (a case's dynamics or output failing somewhere) fails every check.
+        genuine = (zc[ci] >= 0) & (cerr[ci] <= p.eps) & np.all((yh >= S_low) & (yh <= S_high), axis=1)
+        # Written so that NaN and infinities (a case's dynamics or outputs failing somewhere) fail.
         st["nonfinite"] += int((~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)).sum())
         checks = {
-            "b_domain": (mb, ~(mb >= 0), genuine & (np.min(room, axis=1) < 0)),
+            "b_domain": (mb, ~(mb >= 0), genuine & (room < 0)),
             "c_output": (mc, ~(mc >= 0), genuine & (err > p.eps)),
             "d_relation": (md, ~(md > 0), genuine & (zy < 0)),
         }
@@ -401,16 +490,17 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
             violated = failed & viol
             st[f"{name}_failed"] += int(failed.sum())
             st[f"{name}_violated"] += int(violated.sum())
-            mins[name] = min(mins[name], float(np.nanmin(margin)) if np.isfinite(margin).any() else np.inf)
+            key = _sort_margin(margin)
+            mins[name] = min(mins[name], float(np.min(key)))
             for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
                 sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
                 if len(sel) == 0:
                     continue
-                order = sel[_worst_order(margin[sel], idx[ci[sel]], uj[sel])[:WORST]]
+                order = sel[_worst_order(key[sel], idx[ci[sel]], uj[sel])[:WORST]]
                 rows = worst[name].setdefault(group, [])
                 rows.extend(
                     {
-                        "key": (float(margin[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
+                        "key": (float(key[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
                         "x": x[i].tolist(),
                         "x_hat": xh[i].tolist(),
                         "u_hat": p.ucentres[uj[i]].tolist(),
@@ -423,6 +513,11 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
                 )
                 worst[name][group] = merge_worst(rows)
     return {"stats": st, "mins": mins, "worst": worst, "failures": failures}
+
+
+def _sort_margin(margin: np.ndarray) -> np.ndarray:
+    """Margins as they are ranked: NaN (a non-finite evaluation) counts as the worst, -inf."""
+    return np.where(np.isnan(margin), -np.inf, margin)
 
 
 def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np.ndarray:

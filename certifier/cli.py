@@ -147,18 +147,20 @@ def _run(
         console.print(f"nsr-certify: refused: {exc}", markup=False)
         return EXIT_USAGE
     report = build_report(loaded, outcome, {"workers": workers, "chunk_size": chunk_size})
-    if json_path == "-":
-        click.echo(json.dumps(report, indent=2))
-    elif json_path:
-        write_json_atomic(json_path, report)
-    if junit_path:
-        write_junit(junit_path, report)
+    # The verdict first, then the files: a failing write can never hide it (and is then exit 4).
     lines = summary_lines(report)
-    for line in lines if not quiet else [ln for ln in lines if ln.startswith("verdict")]:
+    keep = ("verdict", "warning") if quiet else ("",)
+    for line in [ln for ln in lines if ln.startswith(keep)]:
         style = None
         if line.startswith("verdict"):
             style = "bold green" if report["verdict"] == "PASS" else "bold red"
         console.print(line, style=style, markup=False)
+    if json_path == "-":
+        click.echo(json.dumps(report, indent=2, allow_nan=False))
+    elif json_path:
+        write_json_atomic(json_path, report)
+    if junit_path:
+        write_junit(junit_path, report)
     return EXIT_PASS if outcome.passed else EXIT_FAIL
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cases.system import Box, System
+from certifier import margins as M
 
 
 @dataclass(frozen=True)
@@ -41,7 +42,11 @@ class AxisGrid:
 
     @property
     def radius(self) -> float:
-        return float(np.max(self.steps) / 2.0)
+        """The largest half-width, widened by a few ulps of the box's magnitude: cell centres are
+        computed in float64, and the cells around the computed centres must still cover the box."""
+        mag = float(np.max(np.maximum(np.abs(self.low), np.abs(self.low + self.steps * self.counts))))
+        r = float(np.max(self.steps)) / 2.0 * (1.0 + 4 * M.EPS) + 4 * M.EPS * mag
+        return float(np.nextafter(r, np.inf))
 
     def centres(self, idx: np.ndarray) -> np.ndarray:
         return self.low + (idx + 0.5) * self.steps
@@ -64,14 +69,19 @@ class TCover:
             Box(np.r_[target.states.low, source.states.low], np.r_[target.states.high, source.states.high]), state_step
         )
         self.r = self.grid.radius
-        self.window = epsilon + (target.lipschitz.h + source.lipschitz.h) * self.r
+        self.window = M.keep_window(epsilon, target.lipschitz, source.lipschitz, self.r)
         ct, cs = target.output_coords, source.output_coords
         self.mode = "projection" if ct is not None and cs is not None else "filter"
         if self.mode == "projection":
             self.out_t = list(ct)  # target dims enumerated in a window
             self.out_s = [self.n + c for c in cs]  # the source dims they follow
             self.free = [d for d in range(self.n + self.nh) if d not in self.out_t]
-            self.widths = [int(math.floor(2 * self.window / self.grid.steps[d])) + 3 for d in self.out_t]
+            # Enumerate a little wider than the keep window (its rounding allowance; outputs are
+            # coordinates here, so their magnitude is at most the box's): keep() decides exactly.
+            mag = float(np.max(np.abs(np.r_[self.grid.low, self.grid.low + self.grid.steps * self.grid.counts])))
+            slack = (2 * M.CASE_ULPS + M.ARITH_ULPS) * M.EPS * (4 * mag + self.window) * 2
+            self.enum_window = self.window + slack
+            self.widths = [int(math.floor(2 * self.enum_window / self.grid.steps[d])) + 3 for d in self.out_t]
         else:
             self.out_t, self.out_s, self.widths = [], [], []
             self.free = list(range(self.n + self.nh))
@@ -103,7 +113,10 @@ class TCover:
             for k, (dt, ds) in enumerate(zip(self.out_t, self.out_s)):
                 src_c = self.grid.low[ds] + (idx[:, ds] + 0.5) * self.grid.steps[ds]
                 first = (
-                    np.floor((src_c - self.window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(np.int64) - 1
+                    np.floor((src_c - self.enum_window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(
+                        np.int64
+                    )
+                    - 1
                 )
                 idx[:, dt] = first + np.tile(offsets[:, k], m)
             ok = np.all((idx[:, self.out_t] >= 0) & (idx[:, self.out_t] < self.grid.counts[self.out_t]), axis=1)
@@ -114,8 +127,12 @@ class TCover:
         return idx[keep], x[keep], xh[keep]
 
     def keep(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
-        d = np.max(np.abs(self.target.output(x, np) - self.source.output(xh, np)), axis=1)
-        return ~(d > self.window)  # NaN outputs: the cell may meet T, so it is kept
+        """Cells that may meet T, with a rounding allowance; non-finite outputs are kept (and fail C3)."""
+        hx, hxh = self.target.output(x, np), self.source.output(xh, np)
+        d = np.max(np.abs(hx - hxh), axis=1)
+        allow = M.case_rounding(hx, x) + M.case_rounding(hxh, xh)
+        allow = allow + M.arithmetic(d, self.window, np.max(np.abs(hx), axis=1), np.max(np.abs(hxh), axis=1))
+        return ~(d > self.window + allow) | ~np.isfinite(d)
 
     def to_json(self) -> dict:
         return {

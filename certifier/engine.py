@@ -22,6 +22,7 @@ from cases.system import Box
 from certifier.bounds import Bounds
 from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, merge_blocks, step_block
 from certifier.cover import AxisGrid, TCover
+from certifier.crosscheck import crosscheck
 from certifier.load import Loaded, with_spec
 
 DEFAULT_MAX_PAIRS = 300_000_000
@@ -50,6 +51,8 @@ class Outcome:
     cost: dict
     covers: dict
     elapsed: float
+    rounding: dict | None = None  # the networks' float32 / float64 bounds (None: not reached)
+    crosscheck: dict | None = None
 
     @property
     def passed(self) -> bool:
@@ -71,14 +74,18 @@ def _joint(a: Box, b: Box) -> Box:
 _WORKER: dict = {}
 
 
-def _worker_init(model_bytes: bytes, manifest_obj: dict, manifest_name: str, zb_used: float, kb_used: float) -> None:
+def _worker_init(
+    model_bytes: bytes, manifest_obj: dict, manifest_name: str, base: str, zb_used: float, kb_used: float
+) -> None:
+    from pathlib import Path
+
     import cases
     from formats.manifest import parse_manifest
     from formats.model import parse_model
 
     m = parse_manifest(manifest_obj, manifest_name)
     z, k, _dims, _meta = parse_model(model_bytes)
-    pair = cases.load(m.case, m.constants or None)
+    pair = cases.load(m.case, m.constants or None, expect_sha256=m.source_sha256, base=Path(base))
     _WORKER["p"] = build_problem(m, pair, z, k, zb_used, kb_used)
 
 
@@ -156,7 +163,18 @@ def run(
     def stop_here() -> Outcome:
         for name, title in names[len(checks) - 1 :]:
             checks.append(CheckResult(name, title, None, ["not run: an earlier check failed"]))
-        return Outcome(checks, zb, kb, cost, covers, time.perf_counter() - t0)
+        return Outcome(
+            checks,
+            zb,
+            kb,
+            cost,
+            covers,
+            time.perf_counter() - t0,
+            deployment.get("rounding"),
+            deployment.get("crosscheck"),
+        )
+
+    deployment: dict = {}
 
     cost: dict = {}
     covers: dict = {}
@@ -187,7 +205,13 @@ def run(
             raise TooExpensive(
                 f"{cost[key]:,} {key.replace('_', ' ')} is more than nsr holds in memory ({MAX_MATERIALISED:,})"
             )
-    p, cost = plan(loaded, zb, kb)
+    p, cost = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
+    deployment["rounding"] = p.rounding.to_json()
+    say(
+        f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "
+        f"z's float64 evaluation within {p.z_error:.3g}"
+    )
+    deployment["crosscheck"] = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
     covers = {
         "t_cover": p.tcover.to_json(),
         "input_cover": {**p.ugrid.to_json(), "cells": len(p.ucentres)},
@@ -230,7 +254,14 @@ def run(
         os.environ.update({k: "1" for k in saved})
         try:
             ctx = mp.get_context("spawn")
-            init = (loaded.model_bytes, json.loads(loaded.manifest_text), loaded.manifest_path.name, zb.used, kb.used)
+            init = (
+                loaded.model_bytes,
+                json.loads(loaded.manifest_text),
+                loaded.manifest_path.name,
+                str(loaded.manifest_path.resolve().parent),
+                zb.used,
+                kb.used,
+            )
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init) as ex:
                 for i, res in enumerate(ex.map(_worker_block, rest, chunksize=max(1, len(rest) // (workers * 32)))):
                     results.append(res)
@@ -243,4 +274,6 @@ def run(
                 else:
                     os.environ[k] = v
     checks.append(c3_result(merge_blocks(results)))
-    return Outcome(checks, zb, kb, cost, covers, time.perf_counter() - t0)
+    return Outcome(
+        checks, zb, kb, cost, covers, time.perf_counter() - t0, deployment["rounding"], deployment["crosscheck"]
+    )

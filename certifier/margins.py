@@ -1,36 +1,112 @@
-"""The radius formulas of the spec, one function each (the checks use nothing else).
+"""Every radius and margin term of the spec, one function each (the checks use nothing else).
 
-Each term is what a cell or an input cell adds on top of its centre's values; dropping any one of them
-makes the certifier unsound, and the test suite plants a certificate for each that only that term
-catches (tests/test_soundness_terms.py).
+Each term is what a cell, an input cell or rounding adds on top of the centre's values; dropping any one
+of them makes the certifier unsound, and the test suite plants a certificate for each that only that
+term catches (tests/test_soundness_terms.py). ``p`` is a ``certifier.checks.Problem``.
+
+Rounding (spec repairs 12 and 13): the networks' evaluation errors come from ``certifier.rounding``
+(derived a priori from the weights); the case's dynamics and outputs, evaluated in float64, are taken
+to be accurate to ``CASE_ULPS`` units in the last place of the largest magnitude that enters or leaves
+them (the assumption the constant audit makes too); the certifier's own few additions and subtractions
+per comparison are covered by ``ARITH_ULPS`` ulps of the sum of the magnitudes of their operands.
+delta, at least ``DELTA_FLOOR``, is kept on top of all of it.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
+from formats.manifest import DELTA_FLOOR  # noqa: F401 - the floor lives with the manifest's validation
+
+EPS = float(np.finfo(np.float64).eps)  # 2**-52, one ulp of 1.0
+CASE_ULPS = 64
+ARITH_ULPS = 16
+
+
+# ----------------------------------------------------------------------------- network and cell radii
+
+
+def k_rounding(p) -> float:
+    """How far the deployed float32 K (inputs rounded to float32) may be from nsr's float64 K."""
+    return p.k_error
+
+
+def z_rounding(p) -> float:
+    """How far nsr's float64 z may be from the exact z (z is never deployed)."""
+    return p.z_error
+
 
 def step_radii(p, r: float) -> tuple[float, float, float]:
-    """kappa = L_K max(r, rho_j); rho = L_x r + L_u kappa; rho_hat = L_xh r + L_uh rho_j."""
-    kappa = p.LK * max(r, p.rho)
+    """kappa = L_K max(r, rho_j) + K's rounding; rho = L_x r + L_u kappa; rho_hat = L_xh r + L_uh rho_j."""
+    kappa = p.LK * max(r, p.rho) + k_rounding(p)
     rho = p.target.lipschitz.x * r + p.target.lipschitz.u * kappa
     rhoh = p.source.lipschitz.x * r + p.source.lipschitz.u * p.rho
     return kappa, rho, rhoh
 
 
 def out_radius(p, r: float) -> float:
-    """A cell is out when z(centre) + L_z r < -delta."""
-    return p.Lz * r
+    """A cell is out when z(centre) + L_z r (+ z's rounding) < -delta."""
+    return p.Lz * r + z_rounding(p)
 
 
 def successor_z_radius(p, rho: float, rhoh: float) -> float:
-    """(d): z(y, yh) - L_z max(rho, rho_hat) > delta."""
-    return p.Lz * max(rho, rhoh)
+    """(d): z(y, yh) - L_z max(rho, rho_hat) (- z's rounding) > delta."""
+    return p.Lz * max(rho, rhoh) + z_rounding(p)
 
 
 def initial_z_radius(p) -> float:
-    """C2: z(x0, c_k) - L_z r'_k > delta."""
-    return p.Lz * p.r0
+    """C2: z(x0, c_k) - L_z r'_k (- z's rounding) > delta."""
+    return p.Lz * p.r0 + z_rounding(p)
+
+
+def initial_output_radius(p) -> float:
+    """C2: ||h(x0) - hh(c_k)|| + L_hh r'_k <= eps - delta."""
+    return p.source.lipschitz.h * p.r0
+
+
+def successor_output_radius(p, rho: float, rhoh: float) -> float:
+    """C3 (c): ||h(y) - hh(yh)|| + L_h rho + L_hh rho_hat <= eps - delta."""
+    return p.target.lipschitz.h * rho + p.source.lipschitz.h * rhoh
+
+
+def exemption_radius(p, rhoh: float) -> float:
+    """A source successor is exempt only when the whole box B(yh, rho_hat) misses Xh by more than delta."""
+    return rhoh + delta(p)
+
+
+def output_slack(target_lip, source_lip, r: float, rho: float) -> float:
+    """C0: the smallest cells leave output slack when L_h L_x r + L_hh (L_xh r + L_uh rho) < eps."""
+    return target_lip.h * target_lip.x * r + source_lip.h * (source_lip.x * r + source_lip.u * rho)
+
+
+def keep_window(eps: float, target_lip, source_lip, r: float) -> float:
+    """T-cover: keep cell i if ||h(x_i) - hh(xh_i)|| <= eps + (L_h + L_hh) r_i (a cell that may meet T)."""
+    return eps + (target_lip.h + source_lip.h) * r
 
 
 def delta(p) -> float:
     """The numerical safety margin kept on every comparison."""
     return p.delta
+
+
+# ----------------------------------------------------------------------------- rounding allowances
+
+
+def _rowmax(v: np.ndarray) -> np.ndarray:
+    v = np.abs(np.asarray(v, dtype=np.float64))
+    return v.reshape(v.shape[0], -1).max(axis=1) if v.ndim > 1 else v
+
+
+def case_rounding(*arrays: np.ndarray) -> np.ndarray:
+    """Per row: CASE_ULPS ulps of the largest magnitude among a case function's inputs and outputs (an
+    allowance for the float64 evaluation of f or h, per coordinate of its result)."""
+    m = np.maximum.reduce([_rowmax(a) for a in arrays])
+    return CASE_ULPS * EPS * m
+
+
+def arithmetic(*terms) -> np.ndarray | float:
+    """ARITH_ULPS ulps of the sum of the operands' magnitudes: the certifier's own rounding in a margin."""
+    total = 0.0
+    for t in terms:
+        total = total + (np.abs(t) if isinstance(t, np.ndarray) else abs(float(t)))
+    return ARITH_ULPS * EPS * total

@@ -10,16 +10,61 @@ from pathlib import Path
 
 from certifier.engine import Outcome
 from certifier.load import Loaded
+from formats.files import write_bytes_atomic
 from formats.versions import REPORT_FORMAT, REPORT_VERSION
 
 CLAIM = (
-    "For every source initial state in Xh0 there is a target initial state x0 in X0 related to it; "
-    "related states have outputs at most epsilon = {eps:g} apart; and for every related pair and every "
+    "On the certified boxes X = {X}, X0 = {X0}, U = {U} (target) and Xh = {Xh}, Xh0 = {Xh0}, Uh = {Uh} (source): "
+    "for every source initial state in Xh0 there is a target initial state x0 in X0 related to it; "
+    "related states have outputs at most epsilon = {eps} apart; and for every related pair and every "
     "source input uh in Uh whose source successor stays in Xh, the interface gives u = K(x, xh, uh) in U "
-    "and the successors are related again. Hence, for any controller of the source and any source run "
-    "that stays in Xh, the target started at the witness x0 and driven by u(t) = K(x(t), xh(t), uh(t)) "
-    "keeps ||h(x(t)) - hh(xh(t))|| <= {eps:g} at every step (infinity norm), while the source stays in Xh."
+    "and the successors are related again, with K evaluated exactly or by any IEEE float32 evaluation of "
+    "model.onnx (onnxruntime's included) on inputs rounded to float32. Hence, for any controller of the "
+    "source and any source run that stays in Xh, the target started at the witness x0 and driven by "
+    "u(t) = K(x(t), xh(t), uh(t)) keeps ||h(x(t)) - hh(xh(t))|| <= {eps} at every step (infinity norm), "
+    "while the source stays in Xh."
 )
+EXEMPT_WARNING_SHARE = 0.5
+
+
+def box_text(box) -> str:
+    """A box (a Box or its JSON) as exact numbers: [low, high] per coordinate, joined by x (Python's repr)."""
+    low, high = (box["low"], box["high"]) if isinstance(box, dict) else (box.low, box.high)
+    return " x ".join(f"[{float(lo)!r}, {float(hi)!r}]" for lo, hi in zip(low, high))
+
+
+def claim_text(manifest) -> str:
+    """The claim of a PASS, every number exact (repr), naming the boxes that were certified."""
+    t, s = manifest.target, manifest.source
+    return CLAIM.format(
+        X=box_text(t.states),
+        X0=box_text(t.initial),
+        U=box_text(t.inputs),
+        Xh=box_text(s.states),
+        Xh0=box_text(s.initial),
+        Uh=box_text(s.inputs),
+        eps=repr(float(manifest.epsilon)),
+    )
+
+
+def vacuity_warnings(outcome: Outcome) -> list[str]:
+    """What makes a PASS say little: most pairs exempt, an empty T-cover, every cell out."""
+    c3 = next((c for c in outcome.checks if c.name == "C3"), None)
+    if c3 is None or c3.passed is None or not c3.counts:
+        return []
+    warn = []
+    cells, active = c3.counts.get("cells", 0), c3.counts.get("active_cells", 0)
+    pairs, exempt = c3.counts.get("pairs", 0), c3.counts.get("exempt", 0)
+    if cells == 0:
+        warn.append("vacuous for claim 3: the T-cover is empty (no cell may meet T), so no step was checked")
+    elif active == 0:
+        warn.append(f"vacuous for claim 3: every one of the {cells:,} T-cover cells is out of the relation")
+    if pairs and exempt > EXEMPT_WARNING_SHARE * pairs:
+        warn.append(
+            f"vacuous for most inputs: {exempt:,} of {pairs:,} (cell, input) pairs ({100 * exempt / pairs:.1f} %) are "
+            "exempt because the source leaves Xh; the claim says nothing about them"
+        )
+    return warn
 
 
 def _clean(v):
@@ -95,10 +140,20 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
             "inputs": {
                 "model": {"file": str(loaded.model_path), "sha256": loaded.model_sha256},
                 "manifest": {"file": str(loaded.manifest_path), "sha256": loaded.manifest_sha256},
-                "case": {"ref": m.case, "constants": m.constants, "sha256": loaded.case_sha256},
-                "onnxruntime_max_difference": loaded.crosscheck_max_diff,
+                "case": {
+                    "ref": m.case,
+                    "constants": m.constants,
+                    "file": loaded.case_file,
+                    "sha256": loaded.case_sha256,
+                },
             },
-            "settings": {"epsilon": m.epsilon, "delta": m.delta, "grid": m.grid.to_json()},
+            "settings": {
+                "epsilon": m.epsilon,
+                "delta": m.delta,
+                "grid": m.grid.to_json(),
+                "boxes": {"target": m.target.to_json(), "source": m.source.to_json()},
+            },
+            "deployment": {"rounding": outcome.rounding, "onnxruntime_crosscheck": outcome.crosscheck},
             "bounds": {
                 "L_z": outcome.zb.to_json(),
                 "L_K": outcome.kb.to_json(),
@@ -110,8 +165,9 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
             "checks": [c.to_json() for c in outcome.checks],
             "paper_conditions": paper_conditions(loaded, outcome),
             "verdict": verdict,
-            "claim": CLAIM.format(eps=m.epsilon) if outcome.passed else None,
-            "claim_not_proven": None if outcome.passed else CLAIM.format(eps=m.epsilon),
+            "warnings": vacuity_warnings(outcome) if outcome.passed else [],
+            "claim": claim_text(m) if outcome.passed else None,
+            "claim_not_proven": None if outcome.passed else claim_text(m),
         }
     )
 
@@ -134,12 +190,27 @@ def write_junit(path: str | Path, report: dict) -> None:
             fail.text = "\n".join(c["reasons"])
         elif c["status"] == "not run":
             ET.SubElement(case, "skipped", message="not run: an earlier check failed")
+    if report.get("warnings"):
+        props = ET.SubElement(suite, "properties")
+        for w in report["warnings"]:
+            ET.SubElement(props, "property", name="warning", value=w)
+        ET.SubElement(suite, "system-out").text = "\n".join(f"warning: PASS, but {w}" for w in report["warnings"])
     root = ET.Element("testsuites")
     root.append(suite)
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    ET.ElementTree(root).write(tmp, encoding="utf-8", xml_declaration=True)
-    tmp.replace(path)
+    write_bytes_atomic(path, ET.tostring(root, encoding="utf-8", xml_declaration=True))
+
+
+def num(v, spec: str = ".6g") -> str:
+    """A number for the summary; None (a non-finite value in the JSON) is said as such."""
+    return "non-finite" if v is None else format(v, spec)
+
+
+def verdict_line(report: dict) -> str:
+    if report["verdict"] != "PASS":
+        return "verdict: FAIL"
+    if report.get("warnings"):
+        return "verdict: PASS, but " + "; ".join(report["warnings"])
+    return "verdict: PASS"
 
 
 def summary_lines(report: dict) -> list[str]:
@@ -147,8 +218,27 @@ def summary_lines(report: dict) -> list[str]:
     lines = []
     b = report["bounds"]
     lines.append(
-        f"bounds: L_z = {b['L_z']['used']:.6g} ({b['L_z']['which']}), L_K = {b['L_K']['used']:.6g} ({b['L_K']['which']}), "
-        f"L_V = L_z/4 = {b['L_V']:.6g}; claimed {b['claimed'] or '-'}"
+        f"bounds: L_z = {num(b['L_z']['used'])} ({b['L_z']['which']}), L_K = {num(b['L_K']['used'])} ({b['L_K']['which']}), "
+        f"L_V = L_z/4 = {num(b['L_V'])}; claimed {b['claimed'] or '-'}"
+    )
+    dep = report.get("deployment") or {}
+    if dep.get("rounding"):
+        r, x = dep["rounding"], dep.get("onnxruntime_crosscheck") or {}
+        lines.append(
+            f"float32 deployment: any float32 evaluation of K is within {num(r['K_error_used'], '.3g')} of nsr's float64 K "
+            f"(added to kappa); z's float64 evaluation within {num(r['z_error_used'], '.3g')} (kept on every z comparison); "
+            f"onnxruntime agreed on {x.get('z_points', 0):,} z and {x.get('K_points', 0):,} K points "
+            f"(worst at {num(x.get('worst_fraction_of_bound'), '.2g')} of the bound)"
+        )
+    boxes = report["settings"]["boxes"]
+    lines.append(
+        "boxes: "
+        + "; ".join(
+            f"{side} {name} {box_text(boxes[side][name])}"
+            for side in ("target", "source")
+            for name in ("states", "initial", "inputs")
+        )
+        + f"; epsilon {report['settings']['epsilon']!r}, delta {report['settings']['delta']!r}"
     )
     for c in report["checks"]:
         mark = {"pass": "PASS", "fail": "FAIL", "not run": "----"}[c["status"]]
@@ -163,19 +253,21 @@ def summary_lines(report: dict) -> list[str]:
                 for group in ("violated", "inconclusive"):
                     for row in groups.get(group, [])[:2]:
                         where = {k: row[k] for k in ("x", "x_hat", "u_hat", "centre", "best_witness") if k in row}
-                        lines.append(f"       worst {sub} ({group}): margin {row['margin']:.4g} at {where}")
+                        lines.append(f"       worst {sub} ({group}): margin {num(row['margin'], '.4g')} at {where}")
     pc = report["paper_conditions"]
 
     def fmt(key):
         c = pc[key]
         holds = "?" if c["holds"] is None else ("holds" if c["holds"] else "fails")
-        rhs = "-" if c["rhs"] is None else f"{c['rhs']:.4g}"
-        return f"{key}: {c['lhs']:.4g} <= {rhs} {holds}"
+        rhs = "-" if c["rhs"] is None else num(c["rhs"], ".4g")
+        return f"{key}: {num(c['lhs'], '.4g')} <= {rhs} {holds}"
 
     lines.append(
         "paper's conditions (informative only): " + "; ".join(fmt(k) for k in ("n_lip1", "n_lip1.5", "n_lip2"))
     )
-    lines.append(f"verdict: {report['verdict']}")
+    for w in report.get("warnings", []):
+        lines.append(f"warning: PASS, but {w}")
+    lines.append(verdict_line(report))
     if report["claim"]:
         lines.append("proven: " + report["claim"])
     return lines

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import os
 import platform
 from pathlib import Path
 
 from cases.registry import source_sha256
 from cases.system import Pair, System
+from formats.files import write_bytes_atomic
 from formats.manifest import Grid, Manifest, SystemSpec, write_manifest
 from formats.model import build_model
 from formats.network import Network
@@ -21,6 +23,17 @@ from formats.versions import MANIFEST_VERSION
 
 def system_spec(sys: System) -> SystemSpec:
     return SystemSpec(sys.states, sys.initial, sys.inputs, sys.lipschitz)
+
+
+def manifest_reference(pair: Pair, out_dir: Path) -> str:
+    """The case reference as the manifest stores it: a ``file.py:attr`` path relative to the manifest's
+    folder (where the certifier resolves it), anything else as given."""
+    ref = pair.reference or pair.name
+    target, _, attr = ref.rpartition(":")
+    if not target.endswith(".py"):
+        return ref
+    rel = os.path.relpath(Path(pair.source_file).resolve(), out_dir.resolve())
+    return f"{Path(rel).as_posix()}:{attr}"
 
 
 def provenance(extra: dict | None = None) -> dict:
@@ -59,7 +72,7 @@ def write_certificate(
     out.mkdir(parents=True, exist_ok=True)
     model_bytes = build_model(z, k, (pair.target.n, pair.source.n, pair.source.m)).SerializeToString()
     manifest = Manifest(
-        case=pair.reference or pair.name,
+        case=manifest_reference(pair, out),
         constants=pair.constants,
         source_sha256=source_sha256(pair),
         target=target or system_spec(pair.target),
@@ -75,8 +88,6 @@ def write_certificate(
         format_version=MANIFEST_VERSION,
     )
     model_path, manifest_path = out / "model.onnx", out / "manifest.json"
-    tmp = out / ".model.onnx.tmp"
-    tmp.write_bytes(model_bytes)
-    tmp.replace(model_path)
+    write_bytes_atomic(model_path, model_bytes)
     write_manifest(manifest_path, manifest)
     return model_path, manifest_path

@@ -21,14 +21,16 @@ class FormatError(ValueError):
         return f"{self.file}: {where}{self.message}"
 
 
-EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL = 2, 3, 4
+EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 3, 4, 130
 
 
 def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseException], ...] = ()) -> int:
     """Run a CLI body and map failures to one line and a distinct exit code.
 
-    FormatError: bad input (3); ``usage_errors``: usage (2); anything else: internal (4, traceback
-    only with --debug). ``console`` is the command's stderr console (anything with ``print``)."""
+    FormatError: bad input (3); ``usage_errors``: usage (2); Ctrl-C: 130; anything else, ``SystemExit``
+    raised by code the command called (a case's dynamics, say) included: internal (4, traceback only with
+    --debug). Only the body's own return value can be 0, so exit 0 always comes with a verdict.
+    ``console`` is the command's stderr console (anything with ``print``)."""
     try:
         return fn()
     except FormatError as exc:
@@ -37,7 +39,13 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
     except usage_errors as exc:
         console.print(f"{tool}: {exc}", markup=False)
         return EXIT_USAGE
-    except Exception as exc:  # noqa: BLE001 - one line, then a distinct exit code
+    except KeyboardInterrupt:
+        console.print(f"{tool}: interrupted", markup=False)
+        return EXIT_INTERRUPTED
+    except SystemExit as exc:
+        console.print(f"{tool}: internal error: something called sys.exit({exc.code!r}) before a verdict", markup=False)
+        return EXIT_INTERNAL
+    except BaseException as exc:  # noqa: BLE001 - one line, then a distinct exit code
         if debug:
             console.print_exception()
         console.print(f"{tool}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)

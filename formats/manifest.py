@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,12 @@ import numpy as np
 
 from cases.system import Box, Lipschitz
 from formats.errors import FormatError
+from formats.files import write_json_atomic
 from formats.versions import MANIFEST_FORMAT, MANIFEST_VERSION, check_version
+
+# delta must be at least this: it is the margin for what the derived rounding allowances do not cover
+# (docs/certificate-spec.md, repair 13). A delta of 0 would let a comparison that rounding decided pass.
+DELTA_FLOOR = 1e-9
 
 
 @dataclass(frozen=True)
@@ -187,6 +191,13 @@ def _hex(f: _Fields, key: str) -> str:
     return v
 
 
+def _delta(top: _Fields) -> float:
+    d = top.number("delta", nonneg=True)
+    if not d >= DELTA_FLOOR:
+        raise FormatError(top.file, "delta", f"must be >= {DELTA_FLOOR:g} (the documented floor), got {d!r}")
+    return d
+
+
 def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
     """Validate a decoded JSON document and build a Manifest."""
     top = _Fields(file, obj)
@@ -229,7 +240,7 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
         target=_system(systems.sub("target")),  # type: ignore[arg-type]
         source=_system(systems.sub("source")),  # type: ignore[arg-type]
         epsilon=top.number("epsilon", positive=True),
-        delta=top.number("delta", nonneg=True),
+        delta=_delta(top),
         grid=Grid(
             state_step=grid.number("state_step", positive=True),
             input_step=grid.number("input_step", positive=True),
@@ -259,14 +270,6 @@ def read_manifest(path: str | Path) -> Manifest:
     except json.JSONDecodeError as exc:
         raise FormatError(path.name, None, f"is not valid JSON (line {exc.lineno}: {exc.msg})") from None
     return parse_manifest(obj, path.name)
-
-
-def write_json_atomic(path: str | Path, obj: Any) -> None:
-    """Write JSON to a temporary name in the same folder, then rename: never half-written."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
 
 
 def write_manifest(path: str | Path, manifest: Manifest) -> None:

@@ -1,25 +1,27 @@
-"""``model.onnx``: both networks in one ONNX graph, in a small documented op subset.
+"""``model.onnx``: both networks in one ONNX graph, in a small documented op subset, read strictly.
 
 Graph inputs ``x`` (N, n), ``x_hat`` (N, nh), ``u_hat`` (N, mh), float32. Outputs ``z`` (N, 1), the
 logit of V, and ``K`` (N, m), the interface, clamped into U inside the graph. Each output is a chain
 that starts at a ``Concat`` of graph inputs (``x, x_hat`` for z; ``x, x_hat, u_hat`` for K) and goes
-through these ops only, with every constant an initializer:
+through the ops of ``READERS`` only, every constant a dense float32 initializer.
 
-* ``Gemm`` (transA = 0, any transB, alpha, beta), ``MatMul`` by a constant, ``Add``/``Sub``/``Mul`` by
-  a constant vector (input scaling and biases), ``Relu``, and the clamp: ``Clip`` with constant bounds,
-  or ``Max`` with a constant followed by ``Min`` with a constant.
-
-Anything else is refused with the node's name and op. The reader uses ``onnx.numpy_helper`` only.
-See docs/formats.md.
+The reader is strict because a PASS is only a proof about the graph onnxruntime runs if nsr's reading
+of it is exactly onnxruntime's: it runs ``onnx.checker`` first, refuses default-domain opsets below 13
+(the older Clip, Max and Min read their bounds differently), every op outside the table, every
+attribute its reader does not know, arities other than the op's, sparse initializers, external data,
+initializers that are also graph inputs, non-float32 constants, constants whose broadcast would change
+a shape, tensors produced twice, and nodes or outputs off the two chains. See docs/formats.md.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import TensorProto, helper, numpy_helper
+from onnx import AttributeProto, TensorProto, helper, numpy_helper
 
 from formats.errors import FormatError
 from formats.network import Affine, Clamp, Layer, Network, Relu
@@ -27,11 +29,19 @@ from formats.versions import MODEL_FORMAT, MODEL_VERSION, check_version
 
 INPUTS = ("x", "x_hat", "u_hat")
 BRANCH_INPUTS = {"z": ("x", "x_hat"), "K": ("x", "x_hat", "u_hat")}
-OPSET = 17
-SUPPORTED = ("Concat", "Gemm", "MatMul", "Add", "Sub", "Mul", "Relu", "Clip", "Max", "Min")
-
+OPSET = 17  # what the writer uses
+MIN_OPSET = 13  # Clip's bounds became inputs in 11, Max/Min/Gemm/Relu reached their current form by 13
 
 # ----------------------------------------------------------------------------------------- writing
+
+
+def inward_float32(low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clamp bounds as float32 numbers inside [low, high]: float32(0.3) > 0.3 would put K outside U."""
+    lo = np.asarray(low, np.float64).astype(np.float32)
+    hi = np.asarray(high, np.float64).astype(np.float32)
+    lo = np.where(lo.astype(np.float64) < low, np.nextafter(lo, np.float32(np.inf)), lo)
+    hi = np.where(hi.astype(np.float64) > high, np.nextafter(hi, np.float32(-np.inf)), hi)
+    return lo.astype(np.float32), hi.astype(np.float32)
 
 
 def _branch_nodes(prefix: str, net: Network, out_name: str, inits: list, nodes: list) -> None:
@@ -40,18 +50,16 @@ def _branch_nodes(prefix: str, net: Network, out_name: str, inits: list, nodes: 
     n_layers = len(net.layers)
     for i, layer in enumerate(net.layers):
         last = i == n_layers - 1
+        nxt = out_name if last else f"{prefix}/t{i}"
         if isinstance(layer, Clamp):
             lo, hi = f"{prefix}/clamp{i}_low", f"{prefix}/clamp{i}_high"
-            inits.append(numpy_helper.from_array(layer.low.astype(np.float32), lo))
-            inits.append(numpy_helper.from_array(layer.high.astype(np.float32), hi))
+            low32, high32 = inward_float32(layer.low, layer.high)
+            inits.append(numpy_helper.from_array(low32, lo))
+            inits.append(numpy_helper.from_array(high32, hi))
             mid = f"{prefix}/t{i}_max"
             nodes.append(helper.make_node("Max", [cur, lo], [mid], name=f"{prefix}/clamp{i}_max"))
-            nxt = out_name if last else f"{prefix}/t{i}"
             nodes.append(helper.make_node("Min", [mid, hi], [nxt], name=f"{prefix}/clamp{i}_min"))
-            cur = nxt
-            continue
-        nxt = out_name if last else f"{prefix}/t{i}"
-        if isinstance(layer, Relu):
+        elif isinstance(layer, Relu):
             nodes.append(helper.make_node("Relu", [cur], [nxt], name=f"{prefix}/relu{i}"))
         elif layer.kind == "scale":
             s, o = f"{prefix}/scale{i}", f"{prefix}/offset{i}"
@@ -93,41 +101,217 @@ def build_model(z: Network, k: Network, dims: tuple[int, int, int], metadata: di
 
 def write_model(path: str | Path, z: Network, k: Network, dims: tuple[int, int, int], metadata=None) -> bytes:
     """Write ``model.onnx`` atomically (temporary name, then rename); returns the bytes written."""
+    from formats.files import write_bytes_atomic
+
     data = build_model(z, k, dims, metadata).SerializeToString()
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
+    write_bytes_atomic(path, data)
     return data
 
 
 # ----------------------------------------------------------------------------------------- reading
 
 
-def _const(file: str, node, name: str, inits: dict) -> np.ndarray:
-    if name not in inits:
-        raise FormatError(file, f"node '{node.name}'", f"input '{name}' must be an initializer (a constant)")
-    arr = inits[name]
-    if not np.all(np.isfinite(arr)):
-        raise FormatError(file, f"initializer '{name}'", "holds NaN or infinite values")
-    return arr
+@dataclass(frozen=True)
+class Node:
+    """A node as a reader sees it: its inputs split into the one data tensor and the constants."""
+
+    file: str
+    proto: onnx.NodeProto
+    attrs: dict
+    width: int  # width of the data input
+    consts: dict  # input position -> float64 array
+
+    @property
+    def where(self) -> str:
+        return f"node '{self.proto.name}'"
+
+    def refuse(self, message: str) -> FormatError:
+        return FormatError(self.file, self.where, message)
+
+    def const(self, pos: int) -> np.ndarray:
+        return self.consts[pos]
+
+    def vector(self, pos: int, width: int | None = None) -> np.ndarray:
+        """A constant broadcast against (N, width) without changing the shape: (), (1,), (w,), (1, 1), (1, w)."""
+        c = self.const(pos)
+        w = self.width if width is None else width
+        ok = c.ndim == 0 or (c.ndim == 1 and c.shape[0] in (1, w))
+        ok = ok or (c.ndim == 2 and c.shape[0] == 1 and c.shape[1] in (1, w))
+        if not ok:
+            raise self.refuse(
+                f"constant '{self.proto.input[pos]}' of shape {list(c.shape)} does not broadcast to width {w} without changing the shape"
+            )
+        return np.broadcast_to(c.reshape(-1), (w,)).astype(np.float64).copy()
 
 
-def _attrs(node) -> dict:
-    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+@dataclass(frozen=True)
+class OpRule:
+    """What one op may look like: input count (min, max, optional trailing inputs may be empty), the
+    positions that must be data or constants, its attributes with their types, and its reader."""
+
+    arity: tuple[int, int]
+    data: tuple[int, ...]  # positions that may hold the data tensor (exactly one of them does)
+    attrs: dict[str, int]  # name -> AttributeProto type
+    read: Callable[[Node], Layer | None]
+
+
+def _gemm(node: Node) -> Layer:
+    at = node.attrs
+    if at.get("transA", 0) != 0:
+        raise node.refuse("Gemm with transA = 1 is not supported (the data must be the first operand)")
+    if at.get("transB", 0) not in (0, 1):
+        raise node.refuse(f"transB must be 0 or 1, got {at['transB']}")
+    alpha, beta = float(at.get("alpha", 1.0)), float(at.get("beta", 1.0))
+    if not (np.isfinite(alpha) and np.isfinite(beta)):
+        raise node.refuse("alpha and beta must be finite")
+    B = node.const(1)
+    if B.ndim != 2:
+        raise node.refuse(f"weight must be 2-D, got shape {list(B.shape)}")
+    W = (B.T if not at.get("transB", 0) else B) * alpha  # exact: float32 x float32 fits in float64
+    if W.shape[1] != node.width:
+        raise node.refuse(f"expects width {W.shape[1]} but receives {node.width}")
+    b = np.zeros(W.shape[0])
+    if 2 in node.consts:
+        b = node.vector(2, W.shape[0]) * beta
+    return Affine(W.copy(), b, "gemm", node.proto.name)
+
+
+def _matmul(node: Node) -> Layer:
+    B = node.const(1)
+    if B.ndim != 2:
+        raise node.refuse(f"weight must be 2-D, got shape {list(B.shape)} (a 1-D operand changes the rank)")
+    if B.shape[0] != node.width:
+        raise node.refuse(f"expects width {B.shape[0]} but receives {node.width}")
+    return Affine(B.T.copy(), np.zeros(B.shape[1]), "matmul", node.proto.name)
+
+
+def _const_pos(node: Node) -> int:
+    return next(iter(node.consts))
+
+
+def _add(node: Node) -> Layer:
+    return Affine(np.eye(node.width), node.vector(_const_pos(node)), "bias", node.proto.name)
+
+
+def _sub(node: Node) -> Layer:
+    return Affine(np.eye(node.width), -node.vector(1), "bias", node.proto.name)
+
+
+def _mul(node: Node) -> Layer:
+    return Affine(np.diag(node.vector(_const_pos(node))), np.zeros(node.width), "scale", node.proto.name)
+
+
+def _relu(node: Node) -> Layer:
+    return Relu(node.proto.name)
+
+
+def _bound(node: Node, pos: int, default: float) -> np.ndarray:
+    if pos not in node.consts:
+        return np.full(node.width, default)
+    c = node.const(pos)
+    if c.ndim != 0:
+        raise node.refuse(f"Clip's bound '{node.proto.input[pos]}' must be a scalar (shape []), got {list(c.shape)}")
+    return np.full(node.width, float(c))
+
+
+def _clip(node: Node) -> Layer:
+    lo, hi = _bound(node, 1, -np.inf), _bound(node, 2, np.inf)
+    if np.any(lo > hi):
+        raise node.refuse("Clip's min is above its max")
+    return Clamp(lo, hi, node.proto.name)
+
+
+def _max(node: Node) -> Layer:
+    return Clamp(node.vector(_const_pos(node)), np.full(node.width, np.inf), node.proto.name)
+
+
+def _min(node: Node) -> Layer:
+    return Clamp(np.full(node.width, -np.inf), node.vector(_const_pos(node)), node.proto.name)
+
+
+FLOAT, INT = AttributeProto.FLOAT, AttributeProto.INT
+# The op subset: the table's keys are the allowed ops (Concat starts each chain and has no reader).
+READERS: dict[str, OpRule] = {
+    "Concat": OpRule((1, 3), (), {"axis": INT}, lambda node: None),
+    "Gemm": OpRule((2, 3), (0,), {"alpha": FLOAT, "beta": FLOAT, "transA": INT, "transB": INT}, _gemm),
+    "MatMul": OpRule((2, 2), (0,), {}, _matmul),
+    "Add": OpRule((2, 2), (0, 1), {}, _add),
+    "Sub": OpRule((2, 2), (0,), {}, _sub),
+    "Mul": OpRule((2, 2), (0, 1), {}, _mul),
+    "Relu": OpRule((1, 1), (0,), {}, _relu),
+    "Clip": OpRule((1, 3), (0,), {}, _clip),
+    "Max": OpRule((2, 2), (0, 1), {}, _max),
+    "Min": OpRule((2, 2), (0, 1), {}, _min),
+}
+
+
+def _name(node, index: int) -> str:
+    return node.name or f"#{index}"
+
+
+def _attributes(file: str, node, rule: OpRule) -> dict:
+    out = {}
+    for a in node.attribute:
+        if a.name not in rule.attrs:
+            raise FormatError(
+                file, f"node '{node.name}'", f"attribute '{a.name}' is not read by nsr for {node.op_type}"
+            )
+        if a.type != rule.attrs[a.name]:
+            raise FormatError(file, f"node '{node.name}'", f"attribute '{a.name}' has the wrong type")
+        if a.ref_attr_name:
+            raise FormatError(file, f"node '{node.name}'", f"attribute '{a.name}' refers to a function attribute")
+        out[a.name] = helper.get_attribute_value(a)
+    return out
+
+
+def _initializers(file: str, graph) -> dict[str, np.ndarray]:
+    if len(graph.sparse_initializer):
+        raise FormatError(file, f"sparse_initializer '{graph.sparse_initializer[0].values.name}'", "is not supported")
+    graph_inputs = {vi.name for vi in graph.input}
+    inits: dict[str, np.ndarray] = {}
+    for t in graph.initializer:
+        where = f"initializer '{t.name}'"
+        if t.name in inits:
+            raise FormatError(file, where, "is defined twice")
+        if t.name in graph_inputs:
+            raise FormatError(file, where, "is also a graph input (onnxruntime would let a caller replace it)")
+        if t.data_location == TensorProto.EXTERNAL or len(t.external_data):
+            raise FormatError(file, where, "uses external data (everything must be inside model.onnx)")
+        if t.data_type != TensorProto.FLOAT:
+            raise FormatError(file, where, f"must be float32, got {TensorProto.DataType.Name(t.data_type)}")
+        if t.HasField("segment"):
+            raise FormatError(file, where, "is segmented")
+        if t.raw_data and len(t.float_data):
+            raise FormatError(file, where, "holds both raw_data and float_data")
+        try:
+            arr = numpy_helper.to_array(t)
+        except Exception as exc:
+            raise FormatError(file, where, f"cannot be read ({exc})") from None
+        if arr.dtype != np.float32:
+            raise FormatError(file, where, f"must be float32, got {arr.dtype}")
+        if not np.all(np.isfinite(arr)):
+            raise FormatError(file, where, "holds NaN or infinite values")
+        inits[t.name] = arr.astype(np.float64)
+    return inits
 
 
 def _input_dims(file: str, graph) -> dict[str, int]:
+    names = [vi.name for vi in graph.input]
+    extra = [n for n in names if n not in INPUTS]
+    if extra:
+        raise FormatError(file, "graph.input", f"has input(s) {', '.join(extra)} besides x, x_hat, u_hat")
+    if len(set(names)) != len(names):
+        raise FormatError(file, "graph.input", "names an input twice")
     dims = {}
     for vi in graph.input:
-        if vi.name not in INPUTS:
-            continue
         tt = vi.type.tensor_type
-        if tt.elem_type != TensorProto.FLOAT:
-            raise FormatError(file, f"input '{vi.name}'", "must be float32")
+        if not vi.type.HasField("tensor_type") or tt.elem_type != TensorProto.FLOAT:
+            raise FormatError(file, f"input '{vi.name}'", "must be a float32 tensor")
         shape = tt.shape.dim
-        if len(shape) != 2 or not shape[1].HasField("dim_value"):
+        if len(shape) != 2 or not shape[1].HasField("dim_value") or shape[1].dim_value < 1:
             raise FormatError(file, f"input '{vi.name}'", "must have shape (N, d) with a fixed d")
+        if shape[0].HasField("dim_value"):
+            raise FormatError(file, f"input '{vi.name}'", "must have a symbolic batch dimension (N), not a fixed one")
         dims[vi.name] = int(shape[1].dim_value)
     missing = [name for name in INPUTS if name not in dims]
     if missing:
@@ -135,28 +319,60 @@ def _input_dims(file: str, graph) -> dict[str, int]:
     return dims
 
 
-def _chain(file: str, graph, out_name: str, inits: dict, dims: dict[str, int]) -> Network:
+def _outputs(file: str, graph) -> None:
+    names = [o.name for o in graph.output]
+    if sorted(names) != ["K", "z"]:
+        raise FormatError(file, "graph.output", f"must be exactly z and K, got {names}")
+    for o in graph.output:
+        tt = o.type.tensor_type
+        if tt.elem_type != TensorProto.FLOAT or len(tt.shape.dim) not in (0, 2):
+            raise FormatError(file, f"output '{o.name}'", "must be a float32 tensor of shape (N, d)")
+
+
+def _model_level(file: str, model) -> None:
+    """Everything outside the nodes that could change what onnxruntime runs."""
+    ops = [o for o in model.opset_import if o.domain in ("", "ai.onnx")]
+    if not ops:
+        raise FormatError(file, "opset_import", "has no default-domain opset")
+    version = max(o.version for o in ops)
+    newest = onnx.defs.onnx_opset_version()
+    if version < MIN_OPSET:
+        raise FormatError(file, "opset_import", f"opset {version} is below {MIN_OPSET} (re-export with opset >= 13)")
+    if version > newest:
+        raise FormatError(file, "opset_import", f"opset {version} is newer than this onnx knows ({newest})")
+    if len(model.functions):
+        raise FormatError(file, f"function '{model.functions[0].name}'", "model-local functions are not supported")
+    if len(model.training_info):
+        raise FormatError(file, "training_info", "is not supported")
+    if len(model.configuration):
+        raise FormatError(file, "configuration", "is not supported")
+    if len(model.graph.quantization_annotation):
+        raise FormatError(file, "graph.quantization_annotation", "is not supported")
+    for vi in model.graph.value_info:
+        if vi.type.tensor_type.elem_type != TensorProto.FLOAT:
+            raise FormatError(file, f"value_info '{vi.name}'", "must be a float32 tensor")
+
+
+def _chain(file: str, graph, out_name: str, inits: dict, dims: dict[str, int], producers: dict) -> tuple[Network, set]:
     """Walk back from a graph output to its Concat and turn the nodes into layers."""
-    producers = {o: node for node in graph.node for o in node.output}
     chain = []
     cur = out_name
     seen: set[int] = set()
     while True:
         if cur not in producers:
             raise FormatError(file, f"output '{out_name}'", f"tensor '{cur}' is not produced by any node")
-        node = producers[cur]
-        if id(node) in seen:
+        index, node = producers[cur]
+        if index in seen:
             raise FormatError(file, f"node '{node.name}'", "is part of a cycle")
-        seen.add(id(node))
-        if node.op_type not in SUPPORTED or node.domain not in ("", "ai.onnx"):
-            raise FormatError(file, f"node '{node.name}'", f"unsupported op '{node.op_type}'")
+        seen.add(index)
         chain.append(node)
         if node.op_type == "Concat":
             break
-        data = [i for i in node.input if i and i not in inits]
-        if len(data) != 1:
-            raise FormatError(file, f"node '{node.name}'", "must have exactly one non-constant input")
-        cur = data[0]
+        rule = READERS[node.op_type]
+        data = [(pos, name) for pos, name in enumerate(node.input) if name and name not in inits]
+        if len(data) != 1 or data[0][0] not in rule.data:
+            raise FormatError(file, f"node '{node.name}'", "must have exactly one data input, in a data position")
+        cur = data[0][1]
         if cur in dims:
             raise FormatError(file, f"output '{out_name}'", "must start with a Concat of the graph inputs")
     chain.reverse()
@@ -166,80 +382,55 @@ def _chain(file: str, graph, out_name: str, inits: dict, dims: dict[str, int]) -
         raise FormatError(
             file, f"node '{concat.name}'", f"must concatenate {', '.join(want)} in that order, got {list(concat.input)}"
         )
-    if _attrs(concat).get("axis", None) not in (1, -1):
+    if _attributes(file, concat, READERS["Concat"]).get("axis") not in (1, -1):
         raise FormatError(file, f"node '{concat.name}'", "must concatenate on axis 1")
-    dim = sum(dims[name] for name in want)
+    width = sum(dims[name] for name in want)
     layers: list[Layer] = []
-    for node in chain[1:]:
-        layer = _layer_of(file, node, inits, dim)
+    for proto in chain[1:]:
+        rule = READERS[proto.op_type]
+        consts = {pos: inits[name] for pos, name in enumerate(proto.input) if name and name in inits}
+        node = Node(file, proto, _attributes(file, proto, rule), width, consts)
+        layer = rule.read(node)
         if isinstance(layer, Affine):
-            dim = int(layer.W.shape[0])
+            width = layer.out_dim
         layers.append(layer)
     if not any(isinstance(layer, Affine) for layer in layers):
         raise FormatError(file, f"output '{out_name}'", "has no affine layer")
-    return Network(inputs=want, layers=tuple(layers))
+    return Network(inputs=want, layers=tuple(layers)), seen
 
 
-def _attrs(node) -> dict:
-    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
-
-
-def _vector(file: str, node, name: str, inits: dict, dim: int) -> np.ndarray:
-    c = _const(file, node, name, inits).astype(np.float64)
-    if c.size == 1:
-        return np.full(dim, float(c.reshape(-1)[0]))
-    if c.reshape(-1).size != dim or (c.ndim == 2 and c.shape[0] != 1) or c.ndim > 2:
-        raise FormatError(file, f"node '{node.name}'", f"constant '{name}' of shape {c.shape} does not fit width {dim}")
-    return c.reshape(-1).copy()
-
-
-def _layer_of(file: str, node, inits: dict, dim: int) -> Layer:
-    op = node.op_type
-    at = _attrs(node)
-    where = f"node '{node.name}'"
-    if op == "Relu":
-        return Relu(node.name)
-    if op in ("Gemm", "MatMul"):
-        if node.input[0] in inits or len(node.input) < 2:
-            raise FormatError(file, where, f"{op}'s first input must be the data, its second a constant")
-        if op == "Gemm" and at.get("transA", 0) != 0:
-            raise FormatError(file, where, "Gemm with transA = 1 is not supported")
-        B = _const(file, node, node.input[1], inits).astype(np.float64)
-        if B.ndim != 2:
-            raise FormatError(file, where, f"weight must be 2-D, got shape {B.shape}")
-        W = B.T.copy() if op == "MatMul" or not at.get("transB", 0) else B.copy()
-        if op == "Gemm":
-            W *= float(at.get("alpha", 1.0))
-        if W.shape[1] != dim:
-            raise FormatError(file, where, f"expects width {W.shape[1]} but receives {dim}")
-        b = np.zeros(W.shape[0])
-        if op == "Gemm" and len(node.input) > 2 and node.input[2]:
-            b = _vector(file, node, node.input[2], inits, W.shape[0]) * float(at.get("beta", 1.0))
-        return Affine(W, b, op.lower(), node.name)
-    if op in ("Add", "Sub", "Mul"):
-        consts = [i for i in node.input if i in inits]
-        if op == "Sub" and node.input[0] in inits:
-            raise FormatError(file, where, "Sub must subtract a constant from the data")
-        c = _vector(file, node, consts[0], inits, dim)
-        if op == "Mul":
-            return Affine(np.diag(c), np.zeros(dim), "scale", node.name)
-        return Affine(np.eye(dim), -c if op == "Sub" else c, "bias", node.name)
-    if op == "Clip":
-        lo = (
-            _vector(file, node, node.input[1], inits, dim)
-            if len(node.input) > 1 and node.input[1]
-            else np.full(dim, -np.inf)
-        )
-        hi = (
-            _vector(file, node, node.input[2], inits, dim)
-            if len(node.input) > 2 and node.input[2]
-            else np.full(dim, np.inf)
-        )
-        return Clamp(lo, hi, node.name)
-    c = _vector(file, node, [i for i in node.input if i in inits][0], inits, dim)
-    if op == "Max":
-        return Clamp(c, np.full(dim, np.inf), node.name)
-    return Clamp(np.full(dim, -np.inf), c, node.name)
+def _nodes(file: str, graph, inits: dict, dims: dict) -> dict:
+    """Check every node against its op's rule; the producer of each tensor (exactly one)."""
+    producers: dict[str, tuple[int, onnx.NodeProto]] = {}
+    for index, node in enumerate(graph.node):
+        if not node.name:
+            node.name = _name(node, index)
+        where = f"node '{node.name}'"
+        if node.domain not in ("", "ai.onnx") or node.op_type not in READERS:
+            raise FormatError(
+                file, where, f"unsupported op '{node.op_type}'" + (f" (domain '{node.domain}')" if node.domain else "")
+            )
+        if node.overload or len(node.device_configurations):
+            raise FormatError(file, where, "overloads and device configurations are not supported")
+        rule = READERS[node.op_type]
+        lo, hi = rule.arity
+        if not lo <= len(node.input) <= hi:
+            raise FormatError(file, where, f"{node.op_type} takes {lo}-{hi} inputs here, got {len(node.input)}")
+        required = lo if node.op_type != "Concat" else len(node.input)
+        if any(not name for name in node.input[:required]):
+            raise FormatError(file, where, f"{node.op_type} has an empty required input")
+        if len(node.output) != 1 or not node.output[0]:
+            raise FormatError(file, where, "must have exactly one output")
+        out = node.output[0]
+        if out in producers:
+            raise FormatError(file, where, f"produces '{out}', which node '{producers[out][1].name}' also produces")
+        if out in inits or out in dims:
+            raise FormatError(file, where, f"produces '{out}', which is also an initializer or a graph input")
+        _attributes(file, node, rule)
+        if node.op_type == "Concat" and "axis" not in {a.name for a in node.attribute}:
+            raise FormatError(file, where, "Concat needs its axis attribute")
+        producers[out] = (index, node)
+    return producers
 
 
 def parse_model(data: bytes, file: str = "model.onnx") -> tuple[Network, Network, dict[str, int], dict[str, str]]:
@@ -251,22 +442,30 @@ def parse_model(data: bytes, file: str = "model.onnx") -> tuple[Network, Network
     graph = model.graph
     if len(graph.node) == 0:
         raise FormatError(file, "graph", "is empty (not an ONNX model, or truncated)")
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise FormatError(file, None, f"fails onnx.checker ({first})") from None
+    _model_level(file, model)
     meta = {p.key: p.value for p in model.metadata_props}
     if "nsr.format" in meta:
         check_version(file, meta.get("nsr.format"), meta.get("nsr.format_version"), MODEL_FORMAT, MODEL_VERSION)
-    inits = {}
-    for t in graph.initializer:
-        try:
-            inits[t.name] = numpy_helper.to_array(t)
-        except Exception as exc:
-            raise FormatError(file, f"initializer '{t.name}'", f"cannot be read ({exc})") from None
+    inits = _initializers(file, graph)
     dims = _input_dims(file, graph)
-    outs = {o.name for o in graph.output}
-    for name in ("z", "K"):
-        if name not in outs:
-            raise FormatError(file, "graph.output", f"missing output '{name}'")
-    z = _chain(file, graph, "z", inits, dims)
-    k = _chain(file, graph, "K", inits, dims)
+    _outputs(file, graph)
+    producers = _nodes(file, graph, inits, dims)
+    z, z_nodes = _chain(file, graph, "z", inits, dims, producers)
+    k, k_nodes = _chain(file, graph, "K", inits, dims, producers)
+    off = [graph.node[i].name for i in range(len(graph.node)) if i not in z_nodes | k_nodes]
+    if off:
+        raise FormatError(file, f"node '{off[0]}'", "is on neither the z nor the K chain")
+    if z_nodes & k_nodes:
+        raise FormatError(file, "graph", "the z and K chains share nodes")
+    used = {name for node in graph.node for name in node.input}
+    unused = [name for name in inits if name not in used]
+    if unused:
+        raise FormatError(file, f"initializer '{unused[0]}'", "is not used by any node")
     if z.out_dim != 1:
         raise FormatError(file, "output 'z'", f"must have width 1, got {z.out_dim}")
     return z, k, dims, meta
@@ -301,7 +500,7 @@ def clamp_range(net: Network) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def onnxruntime_forward(data: bytes, x: np.ndarray, xh: np.ndarray, uh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Evaluate the model with onnxruntime (float32), for cross-checks."""
+    """Evaluate the model with onnxruntime (float32 inputs, its default optimisations), for cross-checks."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()

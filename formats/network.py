@@ -1,6 +1,16 @@
 """Feed-forward ReLU networks as nsr reads them from ONNX: a chain of affine maps, ReLUs and clamps.
 
-Weights are stored as float32 in the file and held here as float64 (the certifier's arithmetic).
+Weights are stored as float32 in the file and held here as float64 (the certifier's arithmetic: every
+float32 number is exact in float64). Each layer kind owns its semantics:
+
+* ``forward(v)``: the float64 evaluation nsr's checks use;
+* ``interval(lo, hi)``: an enclosure of the layer's exact image of the box [lo, hi], rounded outward,
+  so the float64 result contains the real-arithmetic one;
+* ``float_error(e, mag, u)``: given inputs known to within ``e`` (per coordinate) whose exact values
+  are at most ``mag`` in magnitude, a bound on how far *any* IEEE evaluation with unit roundoff ``u``
+  (``2**-24`` for float32, ``2**-53`` for float64), in any summation order, with or without fused
+  multiply-adds, can land from the exact output (standard forward error analysis, see
+  docs/certificate-spec.md, repair 12).
 """
 
 from __future__ import annotations
@@ -8,6 +18,26 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+U64 = 2.0**-53  # unit roundoff of float64
+U32 = 2.0**-24  # unit roundoff of float32
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Smallest normal numbers: an underflowing operation errs by at most this much in absolute terms, also
+# where the runtime flushes subnormals to zero (onnxruntime may).
+TINY = {U32: 2.0**-126, U64: 2.0**-1022}
+
+
+def gamma(k: int, u: float) -> float:
+    """gamma_k = k u / (1 - k u): the relative error of k rounded operations (Higham, Lemma 3.1)."""
+    ku = k * u
+    if not ku < 0.5:
+        raise ValueError(f"gamma_{k} with u = {u:g} is not defined (k u >= 1/2)")
+    return ku / (1.0 - ku)
+
+
+def up(v: np.ndarray | float) -> np.ndarray:
+    """Round a non-negative bound computed in float64 upward past its own rounding (a few ulps)."""
+    return np.nextafter(np.asarray(v, dtype=np.float64) * (1.0 + 8 * U64), np.inf)
 
 
 @dataclass(frozen=True)
@@ -19,19 +49,85 @@ class Affine:
     kind: str = "gemm"
     node: str = ""
 
+    @property
+    def in_dim(self) -> int:
+        return int(self.W.shape[1])
+
+    @property
+    def out_dim(self) -> int:
+        return int(self.W.shape[0])
+
+    @property
+    def ops(self) -> int:
+        """Rounded operations on the way to one output, at most: in_dim products and sums, the bias, and
+        a Gemm's alpha and beta scalings."""
+        return self.in_dim + 3
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        out = v @ self.W.T
+        out += self.b
+        return out
+
+    def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre-radius enclosure: W c + b +- (|W| r + rounding of both), rounded outward."""
+        c = (lo + hi) / 2.0
+        r = up(hi - lo) / 2.0 + up(np.abs(c)) * U64  # the halving and the centre's rounding
+        A = np.abs(self.W)
+        mid = c @ self.W.T + self.b
+        rad = r @ A.T
+        slack = gamma(self.ops + 2, U64) * ((np.abs(c) + r) @ A.T + np.abs(self.b)) + TINY[U64] * self.ops
+        wide = up(rad + slack + 2 * U64 * np.abs(mid))
+        return np.nextafter(mid - wide, -np.inf), np.nextafter(mid + wide, np.inf)
+
+    def float_error(self, e: np.ndarray, mag: np.ndarray, u: float) -> np.ndarray:
+        """|fl(W v~ + b) - (W v + b)| <= |W| e + gamma_k (|W| (|v| + e) + |b|) + k tiny, k = ops."""
+        A = np.abs(self.W)
+        reach = (mag + e) @ A.T + np.abs(self.b)
+        return up(e @ A.T + gamma(self.ops, u) * reach + self.ops * TINY[u])
+
+    def magnitude(self, e: np.ndarray, mag: np.ndarray) -> np.ndarray:
+        """A bound on every partial sum (and so every intermediate) a float evaluation can form."""
+        return up((mag + e) @ np.abs(self.W).T + np.abs(self.b))
+
 
 @dataclass(frozen=True)
 class Relu:
     node: str = ""
 
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        np.maximum(v, 0.0, out=v)
+        return v
+
+    def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.maximum(lo, 0.0), np.maximum(hi, 0.0)
+
+    def float_error(self, e: np.ndarray, mag: np.ndarray, u: float) -> np.ndarray:
+        return e  # exact, and 1-Lipschitz per coordinate
+
+    def magnitude(self, e: np.ndarray, mag: np.ndarray) -> np.ndarray:
+        return mag + e
+
 
 @dataclass(frozen=True)
 class Clamp:
-    """Coordinate-wise ``min(max(v, low), high)``; 1-Lipschitz per coordinate."""
+    """Coordinate-wise ``min(max(v, low), high)``; 1-Lipschitz per coordinate, exact in any precision
+    (its bounds are float32 numbers)."""
 
     low: np.ndarray
     high: np.ndarray
     node: str = ""
+
+    def forward(self, v: np.ndarray) -> np.ndarray:
+        return np.minimum(np.maximum(v, self.low), self.high)
+
+    def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.forward(lo), self.forward(hi)
+
+    def float_error(self, e: np.ndarray, mag: np.ndarray, u: float) -> np.ndarray:
+        return e
+
+    def magnitude(self, e: np.ndarray, mag: np.ndarray) -> np.ndarray:
+        return mag + e
 
 
 Layer = Affine | Relu | Clamp
@@ -49,14 +145,14 @@ class Network:
     def in_dim(self) -> int:
         for layer in self.layers:
             if isinstance(layer, Affine):
-                return int(layer.W.shape[1])
+                return layer.in_dim
         raise ValueError("network has no affine layer")
 
     @property
     def out_dim(self) -> int:
         for layer in reversed(self.layers):
             if isinstance(layer, Affine):
-                return int(layer.W.shape[0])
+                return layer.out_dim
         raise ValueError("network has no affine layer")
 
     def affine_layers(self) -> list[Affine]:
@@ -85,16 +181,17 @@ class Network:
         return out[:n]
 
     def _forward(self, v: np.ndarray) -> np.ndarray:
-        out = v
+        out = np.array(v, dtype=np.float64)
         for layer in self.layers:
-            if isinstance(layer, Affine):
-                out = out @ layer.W.T
-                out += layer.b
-            elif isinstance(layer, Relu):
-                np.maximum(out, 0.0, out=out)
-            else:
-                out = np.minimum(np.maximum(out, layer.low), layer.high)
+            out = layer.forward(out)
         return out
+
+    def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """An outward-rounded enclosure of the network's image of the box [lo, hi]."""
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        for layer in self.layers:
+            lo, hi = layer.interval(lo, hi)
+        return lo, hi
 
 
 def mlp(weights: list[tuple[np.ndarray, np.ndarray]], inputs: tuple[str, ...], clamp=None) -> Network:

@@ -49,7 +49,22 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
     from formats.manifest import write_json_atomic
     from simulate.run import simulate
 
+    from formats.errors import FormatError
+
     loaded = load(model, manifest)
+    m = loaded.manifest
+    if loaded.model_sha256 != m.model_sha256:
+        raise FormatError(
+            Path(model).name,
+            None,
+            f"has sha256 {loaded.model_sha256}, the manifest pins {m.model_sha256} (model.sha256)",
+        )
+    if loaded.pair is None:
+        raise FormatError(
+            Path(manifest).name,
+            "pair.source_sha256",
+            f"is {m.source_sha256}, but {loaded.case_file} has sha256 {loaded.case_sha256} (not executed)",
+        )
     eps = loaded.manifest.epsilon
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -100,7 +100,7 @@ def initial_witnesses(loaded: Loaded, xh0: np.ndarray) -> np.ndarray:
     grid = p.s0grid
     idx = np.clip(np.floor((xh0 - grid.low) / grid.steps).astype(np.int64), 0, grid.counts - 1)
     cells, inverse = np.unique(idx, axis=0, return_inverse=True)
-    _, best_w, _, _ = best_witnesses(p, grid.centres(cells), max(1, len(p.witnesses)))
+    _, best_w, _, _, _ = best_witnesses(p, grid.centres(cells), max(1, len(p.witnesses)))
     return p.witnesses[best_w[inverse.reshape(-1)]]
 
 

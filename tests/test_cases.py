@@ -123,6 +123,7 @@ def test_demo_reference_interface_certifies_on_the_default_grid():
     from cases import demo
     from certifier.checks import Problem, c3_result, merge_blocks, step_block
     from certifier.cover import AxisGrid, TCover, witnesses
+    from certifier.rounding import NetworkRounding, Rounding
 
     pair = cases.load("demo")
     t, s = pair.target, pair.source
@@ -162,6 +163,11 @@ def test_demo_reference_interface_certifies_on_the_default_grid():
         s0,
         s0.radius,
         witnesses(t.initial, d["initial_step"], None),
+        # the interface here is a float64 reference function, not a network: no deployment rounding
+        Rounding(
+            NetworkRounding("z", t.states, np.zeros(1), np.zeros(1), 0.0),
+            NetworkRounding("K", t.states, np.zeros(1), np.zeros(1), 0.0),
+        ),
     )
     res = c3_result(merge_blocks([step_block(p, a, b, 16384) for a, b in p.tcover.blocks(16384)]))
     assert res.passed, res.reasons

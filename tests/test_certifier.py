@@ -321,22 +321,20 @@ def test_cover_sizes_do_not_overflow_and_huge_grids_are_refused():
         tc.blocks(16384)
 
 
-@pytest.mark.parametrize("where", ["step_fn", "output_fn"])
-def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
-    """A case whose dynamics (or output map) return NaN on part of X: comparisons with NaN must fail
-    (a NaN margin is not a passing margin), and cells whose outputs are NaN stay in the cover."""
+def _nan_case(tmp_path, where: str, region: str):
+    """A linear pair whose dynamics (or output map) give NaN where ``region`` (an expression in p) holds."""
     case = tmp_path / "nan_case.py"
     case.write_text(
         "import dataclasses\nimport cases\nfrom cases import linear\n\n"
         "def step(x, u, xp):\n"
         "    y = linear.target_step(x, u, xp)\n"
-        "    return xp.where(x[:, 0:1] > 0.9, float('nan'), y)\n\n"
+        f"    p = x[:, 0:1]\n    return xp.where({region}, float('nan'), y)\n\n"
         "def output(x, xp):\n"
-        "    return xp.where(x[:, 0:1] > 0.9, float('nan'), x[:, 0:1])\n\n"
+        f"    p = x[:, 0:1]\n    return xp.where({region}, float('nan'), x[:, 0:1])\n\n"
         "def make():\n"
         "    p = cases.load('linear')\n"
-        f"    t = dataclasses.replace(p.target, {where}={'step' if where == 'step_fn' else 'output'}, output_coords=None)\n"
-        "    return dataclasses.replace(p, target=t, source_file=__file__)\n"
+        f"    t = dataclasses.replace(p.target, {where}={'step' if where == 'step_fn' else 'output'})\n"
+        "    return dataclasses.replace(p, target=t)\n"
     )
     import cases
     from cases.linear import reference_networks
@@ -345,33 +343,50 @@ def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
 
     pair = cases.load(f"{case}:make")
     z, k = reference_networks()
-    paths = write_certificate(
-        tmp_path / "cert", pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02)
-    )
-    out = run(load(*paths), Options(workers=1, audit_samples=200))
-    assert failing(out) == ["C3"]
+    return write_certificate(tmp_path / "cert", pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02))
+
+
+@pytest.mark.parametrize("where", ["step_fn", "output_fn"])
+def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
+    """A case whose dynamics (or output map) return NaN at one cell centre (too thin for the audit to
+    sample): comparisons with NaN must fail (a NaN margin is not a passing margin), and cells whose
+    outputs are NaN stay in the cover and fail."""
+    paths = _nan_case(tmp_path, where, "abs(p - 0.31) < 1e-6")
+    out = run(load(*paths), Options(workers=1, audit_samples=200, fail_fast=False))
+    # a witness at p = 0.31 has a NaN output too: C2 meets it as well
+    assert failing(out) == (["C3"] if where == "step_fn" else ["C2", "C3"])
     c3 = check(out, "C3")
     assert c3.counts["nonfinite"] > 0
     assert any("NaN" in r for r in c3.reasons)
-    sub = "b_domain" if where == "step_fn" else "c_output"
-    assert c3.counts[f"{sub}_failed"] > 0  # a NaN margin counts as failing, not passing
+    if where == "step_fn":
+        assert c3.counts["b_domain_failed"] > 0  # a NaN margin counts as failing, not passing
+
+
+@pytest.mark.parametrize("where", ["step_fn", "output_fn"])
+def test_nan_found_by_the_audit_refutes_the_constant(tmp_path, where):
+    """Where the audit samples a non-finite value, that is a finding (no finite constant holds), not a
+    ratio of 0."""
+    paths = _nan_case(tmp_path, where, "p > 0.9")
+    out = run(load(*paths), Options(workers=1, audit_samples=200))
+    assert failing(out) == ["C1"]
+    assert any("is not finite" in r for r in check(out, "C1").reasons)
 
 
 def test_onnxruntime_disagreement_is_bad_input(linear_cert, monkeypatch):
     """If onnxruntime computes something else than nsr's reading of the graph, the file means
     something nsr does not understand: refused as bad input, never certified."""
-    import certifier.load as L
+    import certifier.crosscheck as X
     from formats.errors import FormatError
 
-    real = L.onnxruntime_forward
+    real = X.onnxruntime_forward
 
     def skewed(data, x, xh, uh):
         z, k = real(data, x, xh, uh)
         return z, k + 0.01
 
-    monkeypatch.setattr(L, "onnxruntime_forward", skewed)
-    with pytest.raises(FormatError, match="output 'K' onnxruntime and nsr's reading of the graph disagree"):
-        load(*linear_cert)
+    monkeypatch.setattr(X, "onnxruntime_forward", skewed)
+    with pytest.raises(FormatError, match=r"output 'K'\[0\] onnxruntime gives .* above the float32 bound"):
+        run(load(*linear_cert), Options(workers=1))
 
 
 def test_k_clamped_wider_than_u_fails_c1(tmp_path):

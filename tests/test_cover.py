@@ -30,8 +30,9 @@ def test_grid_shrinks_the_step_to_tile_the_box():
 def test_projection_window_keeps_exactly_what_filtering_keeps(name, step):
     pair = cases.load(name)
     proj = TCover(pair.target, pair.source, step, pair.defaults["epsilon"])
-    t = dataclasses.replace(pair.target, output_coords=None)
-    s = dataclasses.replace(pair.source, output_coords=None)
+    # the same projections written as plain functions: the certifier must filter the full grid for them
+    t = dataclasses.replace(pair.target, output_fn=lambda x, xp, c=pair.target.output_fn.coords: x[:, list(c)])
+    s = dataclasses.replace(pair.source, output_fn=lambda x, xp, c=pair.source.output_fn.coords: x[:, list(c)])
     filt = TCover(t, s, step, pair.defaults["epsilon"])
     assert proj.mode == "projection" and filt.mode == "filter"
     assert proj.candidates < filt.candidates

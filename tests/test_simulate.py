@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -69,8 +70,8 @@ def test_other_input_modes_run(tmp_path, mode):
 
 
 def test_falsifier_catches_a_planted_unsound_certificate(tmp_path):
-    """The demo with K's output layer scaled by 0.8, manifest kept: the falsifier finds runs whose
-    outputs drift more than epsilon apart while the source stays in its domain, and exits 1."""
+    """The demo with K's output layer scaled by 0.8, the manifest re-pinned to it: the falsifier finds
+    runs whose outputs drift more than epsilon apart while the source stays in its domain, and exits 1."""
     bad = tmp_path / "bad"
     shutil.copytree(ROOT / "examples" / "demo", bad)
     m = onnx.load(bad / "model.onnx")
@@ -78,6 +79,9 @@ def test_falsifier_catches_a_planted_unsound_certificate(tmp_path):
     init = next(t for t in m.graph.initializer if t.name == last.input[1])
     init.CopyFrom(numpy_helper.from_array((numpy_helper.to_array(init) * 0.8).astype(np.float32), init.name))
     onnx.save(m, bad / "model.onnx")
+    man = json.loads((bad / "manifest.json").read_text())
+    man["model"]["sha256"] = hashlib.sha256((bad / "model.onnx").read_bytes()).hexdigest()
+    (bad / "manifest.json").write_text(json.dumps(man))
     res = CliRunner().invoke(
         main,
         [
@@ -100,6 +104,20 @@ def test_falsifier_catches_a_planted_unsound_certificate(tmp_path):
     assert summary["violations"] > 0 and summary["worst_error"] > summary["epsilon"]
     ex = summary["violation_examples"][0]
     assert {"run", "step", "error", "seed", "x0", "x_hat0"} <= set(ex)
+
+
+def test_a_model_other_than_the_manifests_is_refused(tmp_path):
+    """The linear model with the demo's manifest: not the certified network, so nothing to falsify."""
+    res = CliRunner().invoke(
+        main,
+        [
+            str(ROOT / "examples" / "linear" / "model.onnx"),
+            str(ROOT / "examples" / "demo" / "manifest.json"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
+    assert res.exit_code == 3 and "the manifest pins" in res.output
 
 
 def test_bad_input_exits_3(tmp_path):

@@ -115,13 +115,14 @@ class Trainer:
         self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
         self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
         # The certifier's own covers; each round checks them with the current networks swapped in.
+        z0, k0 = self.exported()
         self.problem = Problem.over(
             t,
             s,
-            None,
-            None,
-            0.0,
-            0.0,
+            z0,
+            k0,
+            lipschitz_bounds(z0).used,
+            lipschitz_bounds(k0).used,
             cfg.epsilon,
             cfg.delta,
             cfg.state_step,
@@ -130,6 +131,7 @@ class Trainer:
             cfg.initial_step,
         )
         self.tcover = self.problem.tcover
+        self.k_rounding = self.problem.k_error
         blocks = self.tcover.blocks(65536)
         order = (
             self.rng.permutation(len(blocks)) if self.tcover.candidates > MAX_TRAIN_CELLS else np.arange(len(blocks))
@@ -198,7 +200,7 @@ class Trainer:
         x, xh, uh = self._batch()
         Lz, LK = self.z.lipschitz_bound(), self.k.lipschitz_bound()
         r, rj, dl, eps = self.r, self.rho_j, cfg.delta, cfg.epsilon
-        kappa = LK * max(r, rj)
+        kappa = LK * max(r, rj) + self.k_rounding  # as certifier.margins.step_radii
         rho = t.lipschitz.x * r + t.lipschitz.u * kappa
         rhoh = s.lipschitz.x * r + s.lipschitz.u * rj
         m_z = max(4 * cfg.eta, 0.05)
@@ -256,7 +258,8 @@ class Trainer:
         slack = t.lipschitz.h * t.lipschitz.x * self.r + s.lipschitz.h * (
             s.lipschitz.x * self.r + s.lipschitz.u * self.rho_j
         )
-        p = dataclasses.replace(self.problem, z=z, k=k, Lz=zb.used, LK=kb.used)
+        p = self.problem.with_networks(z, k, zb.used, kb.used)
+        self.k_rounding = p.k_error  # what the deployed float32 K may differ by: the losses aim past it
         c2 = check_c2(p, cfg.chunk_size)
         failed, pairs, fails = 0, 0, []
         for a, b in self.round_blocks:
