@@ -105,14 +105,18 @@ def reference_networks(
     clamp_to: float = 2.8,
     ignore_q: bool = False,
     slab: float | None = None,
+    k_offset: float = 20.0,
+    z_offset: float | None = None,
 ):
     """The hand-written relation and interface as exact ReLU networks (``formats.network.Network``).
 
     z(p, q, xh) = 0.7 - relu(q) - relu(-q); K = clamp_U(relu(G v + M) - M) with G the interface gain
     above and M = 20 (larger than |G v| on the boxes, so the ReLU is the identity there). The keyword
     arguments plant bugs for the tests: a wrong gain, a bias, no clamp or a clamp wider than U
-    (``clamp_to``), a relation that ignores q, and
-    ``slab=q0``: the relation z = 0.005 - |q - q0|, a slab thinner than a grid cell.
+    (``clamp_to``), a relation that ignores q,
+    ``slab=q0``: the relation z = 0.005 - |q - q0|, a slab thinner than a grid cell, and large offsets
+    that make the networks lose precision: ``k_offset`` (the M above; float32 loses about M 2**-24) and
+    ``z_offset`` (z = 0.7 - relu(relu(q + M) - M) - relu(relu(-q + M) - M); float64 loses about M 2**-53).
     """
     import numpy as np
 
@@ -128,13 +132,23 @@ def reference_networks(
             ],
             ("x", "x_hat"),
         )
+    elif z_offset is not None:  # relu(q + M) - M rounds q to float64's grid at M
+        Mz = z_offset
+        z = mlp(
+            [
+                (np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]), np.array([Mz, Mz])),
+                (np.eye(2), np.array([-Mz, -Mz])),
+                (np.array([[-1.0, -1.0]]), np.array([0.7])),
+            ],
+            ("x", "x_hat"),
+        )
     else:
         z = mlp(
             [(np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]]), np.zeros(2)), (np.array([[-1.0, -1.0]]), np.array([0.7]))],
             ("x", "x_hat"),
         )
     G = k_gain * np.array([[-4.5, -2.5, 4.75, 0.5]])
-    M = 20.0
+    M = k_offset
     k = mlp(
         [(G, np.array([M + k_bias])), (np.array([[1.0]]), np.array([-M]))],
         ("x", "x_hat", "u_hat"),

@@ -442,12 +442,12 @@ def parse_model(data: bytes, file: str = "model.onnx") -> tuple[Network, Network
     graph = model.graph
     if len(graph.node) == 0:
         raise FormatError(file, "graph", "is empty (not an ONNX model, or truncated)")
+    _model_level(file, model)
     try:
         onnx.checker.check_model(model, full_check=True)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         raise FormatError(file, None, f"fails onnx.checker ({first})") from None
-    _model_level(file, model)
     meta = {p.key: p.value for p in model.metadata_props}
     if "nsr.format" in meta:
         check_version(file, meta.get("nsr.format"), meta.get("nsr.format_version"), MODEL_FORMAT, MODEL_VERSION)

@@ -46,10 +46,9 @@ def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug
 
 def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_plot) -> int:
     from certifier.load import load
+    from formats.errors import FormatError
     from formats.manifest import write_json_atomic
     from simulate.run import simulate
-
-    from formats.errors import FormatError
 
     loaded = load(model, manifest)
     m = loaded.manifest
