@@ -242,7 +242,7 @@ def _layer(draw, prefix: str, i: int, cur: str, width: int, inits: dict):
 def random_models(draw):
     inits: dict = {}
     chains = []
-    for prefix, cur, width, final in (("z", "zc", 2, "z"), ("k", "kc", 3, "K")):
+    for prefix, cur, width in (("z", "zc", 2), ("k", "kc", 3)):
         nodes = []
         for i in range(draw(st.integers(1, 4))):
             new, cur, width = _layer(draw, prefix, i, cur, width, inits)
