@@ -182,8 +182,9 @@ class Network:
 
     def _forward(self, v: np.ndarray) -> np.ndarray:
         out = np.array(v, dtype=np.float64)
-        for layer in self.layers:
-            out = layer.forward(out)
+        with np.errstate(all="ignore"):  # non-finite inputs give non-finite outputs, which the checks fail
+            for layer in self.layers:
+                out = layer.forward(out)
         return out
 
     def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
