@@ -243,6 +243,13 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
         elif not np.all((pts >= X0.low) & (pts <= X0.high)):
             bad = int(np.nonzero(~np.all((pts >= X0.low) & (pts <= X0.high), axis=1))[0][0])
             fail(f"grid.witnesses.points[{bad}] = {pts[bad].tolist()} is not in X0")
+    for label, spec, sys in (("target", m.target, pair.target), ("source", m.source, pair.source)):
+        fail_shape = _shape_problem(with_spec(sys, spec))
+        if fail_shape:
+            fail(f"systems.{label}: {fail_shape}")
+    if res.reasons:
+        res.passed = False
+        return res
     audits = []
     for label, spec, sys in (("target", m.target, pair.target), ("source", m.source, pair.source)):
         for a in audit_system(with_spec(sys, spec), samples=audit_samples, seed=0 if label == "target" else 10):
@@ -252,6 +259,22 @@ def check_c1(loaded: Loaded, audit_samples: int = 4000) -> CheckResult:
     res.details = {"audit": audits, "model_sha256": loaded.model_sha256, "case_sha256": loaded.case_sha256}
     res.passed = not res.reasons
     return res
+
+
+def _shape_problem(sys: System, count: int = 16) -> str:
+    """The case's declared dimensions, checked on sample points: f gives (N, n) and h gives (N, l).
+    (A (N,) output would broadcast against the other system's (N, l) into an (N, N) comparison.)"""
+    rng = np.random.default_rng(0)
+    x, u = sys.states.sample(rng, count), sys.inputs.sample(rng, count)
+    try:
+        y, h = np.asarray(sys.step(x, u, np)), np.asarray(sys.output(x, np))
+    except Exception as exc:  # noqa: BLE001 - the case's code failing is a finding about the case
+        return f"the dynamics or output map raise {type(exc).__name__}: {exc}"
+    if y.shape != (count, sys.n):
+        return f"step gives shape {y.shape[1:]} per batch of {count}, the state has {sys.n} coordinates"
+    if h.shape != (count, sys.l):
+        return f"the output map gives shape {h.shape} for {count} states, output_dim is {sys.l}"
+    return ""
 
 
 # --------------------------------------------------------------------------------------------- C2

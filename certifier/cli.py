@@ -91,7 +91,7 @@ class Progress:
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 @click.version_option(package_name="nsr")
 def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet, debug):
-    """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1."""
+    """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
     console = Console(stderr=True, highlight=False, soft_wrap=True)
     sys.exit(
         guarded(

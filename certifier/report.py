@@ -153,7 +153,11 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
                 "grid": m.grid.to_json(),
                 "boxes": {"target": m.target.to_json(), "source": m.source.to_json()},
             },
-            "deployment": {"rounding": outcome.rounding, "onnxruntime_crosscheck": outcome.crosscheck},
+            "deployment": {
+                "rounding": outcome.rounding,
+                "onnxruntime_crosscheck": outcome.crosscheck,
+                "claimed": {k: m.claims.get(k) for k in ("K_deployment_error", "z_evaluation_error") if k in m.claims},
+            },
             "bounds": {
                 "L_z": outcome.zb.to_json(),
                 "L_K": outcome.kb.to_json(),

@@ -322,3 +322,17 @@ def X_bounds(loaded):
     from certifier.bounds import lipschitz_bounds
 
     return lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
+
+
+def test_an_output_of_the_wrong_shape_fails_c1(tmp_path):
+    """An output map returning (N,) would broadcast against the source's (N, 1) into (N, N)."""
+    src = (
+        "import dataclasses\nimport cases\n\n"
+        "def out(x, xp):\n    return x[:, 0]\n\n"
+        "def make():\n    p = cases.load('linear')\n"
+        "    return dataclasses.replace(p, target=dataclasses.replace(p.target, output_fn=out))\n"
+    )
+    model, manifest, _ = cert_for_case_file(tmp_path, src)
+    out = run(load(model, manifest), Options(workers=1))
+    c1 = next(c for c in out.checks if c.name == "C1")
+    assert c1.passed is False and any("output_dim is 1" in r for r in c1.reasons)

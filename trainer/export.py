@@ -17,6 +17,7 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
     cfg = tr.cfg
     z, k = tr.exported()
     zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
+    rounding = tr.problem.with_networks(z, k, zb.used, kb.used).rounding
     last = tr.history[tr.best[3]] if tr.best else None
     return write_certificate(
         out_dir,
@@ -49,6 +50,8 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
             "L_K": float(tr.k.lipschitz_bound().detach()),
             "L_z_float32": zb.used,
             "L_K_float32": kb.used,
+            "K_deployment_error": rounding.k_error,
+            "z_evaluation_error": rounding.z_error,
         },
         extra_provenance={"torch": torch.__version__},
     )
