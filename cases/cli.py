@@ -38,7 +38,7 @@ def main(case, constants, samples, rounds, seed, as_json, debug):
 def _run(console, case, constants, samples, rounds, seed, as_json) -> int:
     import cases
     from cases.audit import audit_pair
-    from formats.errors import FormatError
+    from formats.errors import ExitCode, FormatError
 
     try:
         pair = cases.load(case, constants)
@@ -65,7 +65,7 @@ def _run(console, case, constants, samples, rounds, seed, as_json) -> int:
     for r in refuted:
         console.print(f"{r.system}: {r.finding()}", markup=False)
     console.print(f"nsr-audit: {len(refuted)} of {len(results)} declared constants refuted", markup=False)
-    return 1 if refuted else 0
+    return ExitCode.NEGATIVE if refuted else ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -17,14 +17,12 @@ from cases.audit import audit_system
 from cases.system import System
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
-from certifier.cover import AxisGrid, TCover, witnesses
+from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
+from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
 from certifier.rounding import Rounding, network_rounding
 from formats.model import clamp_range
 from formats.network import Network
-
-WORST = 5  # worst cells kept per check
-SUBCHECKS = ("b_domain", "c_output", "d_relation")
 
 
 @dataclass
@@ -101,8 +99,17 @@ class Problem:
     ) -> Problem:
         """The covers of the spec for these systems and steps (used by the certifier and the trainer),
         and the networks' rounding bounds on the boxes the checks use (FormatError when out of range)."""
-        ugrid = AxisGrid.over(source.inputs, input_step)
-        s0grid = AxisGrid.over(source.initial, initial_step)
+        from formats.manifest import Grid
+
+        grid = Grid(state_step, input_step, initial_step, witness_step, witness_points)
+        grids = Grids.over(target.states, source.states, source.inputs, source.initial, target.initial, grid)
+        return Problem.on(target, source, z, k, Lz, LK, eps, delta, grids, state_step)
+
+    @staticmethod
+    def on(
+        target, source, z, k, Lz: float, LK: float, eps: float, delta: float, grids: Grids, state_step: float
+    ) -> Problem:
+        """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds."""
         tcover = TCover(target, source, state_step, eps)
         return Problem(
             target=target,
@@ -114,13 +121,13 @@ class Problem:
             eps=eps,
             delta=delta,
             tcover=tcover,
-            ugrid=ugrid,
-            ucentres=ugrid.all_centres(),
-            rho=ugrid.radius,
-            s0grid=s0grid,
-            r0=s0grid.radius,
-            witnesses=witnesses(target.initial, witness_step, witness_points),
-            rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, ugrid.radius, delta)),
+            ugrid=grids.inputs,
+            ucentres=grids.inputs.all_centres(),
+            rho=grids.rho,
+            s0grid=grids.initial,
+            r0=grids.r0,
+            witnesses=grids.witnesses(),
+            rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, grids.rho, delta)),
         )
 
     def with_networks(self, z: Network, k: Network, Lz: float, LK: float) -> Problem:
@@ -145,11 +152,11 @@ def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
 # --------------------------------------------------------------------------------------------- C0
 
 
-def check_c0(loaded: Loaded, problem_steps: dict) -> tuple[CheckResult, Bounds, Bounds]:
+def check_c0(loaded: Loaded) -> tuple[CheckResult, Bounds, Bounds]:
     """Recompute L_z and L_K; check the output slack of the smallest cells."""
     m = loaded.manifest
     zb, kb = lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
-    r, rho = problem_steps["r"], problem_steps["rho"]
+    r, rho = loaded.grids.r, loaded.grids.rho
     slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, r, rho)
     res = CheckResult("C0", "static: network bounds and output slack", True)
     res.details = {
@@ -396,44 +403,28 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
 # --------------------------------------------------------------------------------------------- C3
 
 
-def _empty_stats() -> dict:
-    return {
-        "cells": 0,
-        "out_cells": 0,
-        "active_cells": 0,
-        "pairs": 0,
-        "exempt": 0,
-        "nonfinite": 0,
-        **{f"{s}_failed": 0 for s in SUBCHECKS},
-        **{f"{s}_violated": 0 for s in SUBCHECKS},
-    }
-
-
 def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) -> dict:
     """C3 on the T-cover cells of base indices [start, stop): counts, minimum margins, worst rows.
 
     With ``collect > 0`` it also returns up to that many failing (x, x_hat, u_hat) rows (the trainer's
     counterexamples); the certifier itself never collects."""
     idx, X, XH = p.tcover.cells(start, stop)
-    st = _empty_stats()
-    st["cells"] = len(X)
-    mins = {s: np.inf for s in SUBCHECKS}
-    worst: dict[str, dict] = {s: {} for s in SUBCHECKS}
-    failures: list[np.ndarray] = []
+    st = StepResult(cells=len(X))
+    failures = st.failures
     if len(X) == 0:
-        return {"stats": st, "mins": mins, "worst": worst, "failures": failures}
+        return st
     r = p.tcover.r
     t, s = p.target, p.source
     dl = M.delta(p)
     zc = p.zval(X, XH)
     cerr = np.max(np.abs(t.output(X, np) - s.output(XH, np)), axis=1)
     # A non-finite z or output at a centre fails (such a cell is never out: it is checked in full too).
-    st["nonfinite"] += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
+    st.nonfinite += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
     zr = M.out_radius(p, r)
     out = np.isfinite(zc) & (zc + zr + M.arithmetic(zc, zr, dl) < -dl)
-    st["out_cells"] = int(out.sum())
+    st.out_cells = int(out.sum())
     act = np.nonzero(~out)[0]
-    st["active_cells"] = len(act)
+    st.active_cells = len(act)
     J = len(p.ucentres)
     _kappa, rho, rhoh = M.step_radii(p, r)
     zrad = M.successor_z_radius(p, rho, rhoh)
@@ -463,8 +454,8 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
             + M.arithmetic(beyond, exrad, np.max(np.abs(yh), axis=1), np.max(np.abs(S_low) + np.abs(S_high)))
         )
         live = ~exempt
-        st["pairs"] += len(ci)
-        st["exempt"] += int(exempt.sum())
+        st.pairs += len(ci)
+        st.exempt += int(exempt.sum())
         if not live.any():
             continue
         ci, uj, x, xh, k, y, yh = ci[live], uj[live], x[live], xh[live], k[live], y[live], yh[live]
@@ -499,7 +490,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         # the radius-free check fails there.
         genuine = (zc[ci] >= 0) & (cerr[ci] <= p.eps) & np.all((yh >= S_low) & (yh <= S_high), axis=1)
         # Written so that NaN and infinities (a case's dynamics or outputs failing somewhere) fail.
-        st["nonfinite"] += int((~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)).sum())
+        st.nonfinite += int((~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)).sum())
         checks = {
             "b_domain": (mb, ~(mb >= 0), genuine & (room < 0)),
             "c_output": (mc, ~(mc >= 0), genuine & (err > p.eps)),
@@ -511,31 +502,33 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
                 failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
         for name, (margin, failed, viol) in checks.items():
             violated = failed & viol
-            st[f"{name}_failed"] += int(failed.sum())
-            st[f"{name}_violated"] += int(violated.sum())
+            tally = st.tally(name)
+            tally.failed += int(failed.sum())
+            tally.violated += int(violated.sum())
             key = _sort_margin(margin)
-            mins[name] = min(mins[name], float(np.min(key)))
+            tally.min_margin = min(tally.min_margin, float(np.min(key)))
             for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
                 sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
                 if len(sel) == 0:
                     continue
                 order = sel[_worst_order(key[sel], idx[ci[sel]], uj[sel])[:WORST]]
-                rows = worst[name].setdefault(group, [])
-                rows.extend(
-                    {
-                        "key": (float(key[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
-                        "x": x[i].tolist(),
-                        "x_hat": xh[i].tolist(),
-                        "u_hat": p.ucentres[uj[i]].tolist(),
-                        "half_width": r,
-                        "input_half_width": p.rho,
-                        "margin": float(margin[i]),
-                        "status": "violated" if violated[i] else ("inconclusive" if failed[i] else "pass"),
-                    }
-                    for i in order
+                tally.add_rows(
+                    group,
+                    [
+                        {
+                            "key": (float(key[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
+                            "x": x[i].tolist(),
+                            "x_hat": xh[i].tolist(),
+                            "u_hat": p.ucentres[uj[i]].tolist(),
+                            "half_width": r,
+                            "input_half_width": p.rho,
+                            "margin": float(margin[i]),
+                            "status": "violated" if violated[i] else ("inconclusive" if failed[i] else "pass"),
+                        }
+                        for i in order
+                    ],
                 )
-                worst[name][group] = merge_worst(rows)
-    return {"stats": st, "mins": mins, "worst": worst, "failures": failures}
+    return st
 
 
 def _sort_margin(margin: np.ndarray) -> np.ndarray:
@@ -548,37 +541,22 @@ def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np
     return np.lexsort(keys)
 
 
-def merge_worst(rows: list) -> list:
-    """The WORST rows with the smallest (margin, cell index, input index): deterministic."""
-    return sorted(rows, key=lambda r: r["key"])[:WORST]
+def merge_blocks(results) -> StepResult:
+    """All blocks' results added up (order-free)."""
+    return total(results)
 
 
-def merge_blocks(results: list[dict]) -> dict:
-    st = _empty_stats()
-    mins = {s: np.inf for s in SUBCHECKS}
-    worst: dict[str, dict] = {s: {} for s in SUBCHECKS}
-    for res in results:
-        for key, v in res["stats"].items():
-            st[key] += v
-        for name in SUBCHECKS:
-            mins[name] = min(mins[name], res["mins"][name])
-            for group, rows in res["worst"][name].items():
-                worst[name][group] = merge_worst(worst[name].get(group, []) + rows)
-    return {"stats": st, "mins": mins, "worst": worst}
-
-
-def c3_result(merged: dict) -> CheckResult:
-    st, mins, worst = merged["stats"], merged["mins"], merged["worst"]
+def c3_result(merged: StepResult) -> CheckResult:
     res = CheckResult("C3", "step: every related pair and every source input keeps the relation", True)
-    res.counts = dict(st)
-    for name in SUBCHECKS:
-        res.counts[f"{name}_inconclusive"] = st[f"{name}_failed"] - st[f"{name}_violated"]
-    res.margins = {name: (None if not np.isfinite(v) else v) for name, v in mins.items()}
+    res.counts = merged.counts()
+    res.margins = {
+        name: (None if not np.isfinite(v) else v) for name, v in ((n, merged.tally(n).min_margin) for n in SUBCHECKS)
+    }
     res.worst = {
         name: {
-            g: [{k: v for k, v in row.items() if k != "key"} for row in worst[name][g]]
-            for g in ("violated", "inconclusive", "tightest")
-            if g in worst[name]
+            g: [{k: v for k, v in row.items() if k != "key"} for row in merged.tally(name).worst[g]]
+            for g in GROUPS
+            if g in merged.tally(name).worst
         }
         for name in SUBCHECKS
     }
@@ -587,18 +565,18 @@ def c3_result(merged: dict) -> CheckResult:
         "c_output": "(c) successor outputs not epsilon-close with margin",
         "d_relation": "(d) successor not in the relation with margin (z too small)",
     }
-    if st["nonfinite"]:
+    if merged.nonfinite:
         res.passed = False
         res.reasons.append(
-            f"{st['nonfinite']} (cell, input) pairs gave NaN or infinite values (the case's dynamics or outputs)"
+            f"{merged.nonfinite} (cell, input) pairs gave NaN or infinite values (the case's dynamics or outputs)"
         )
     for name in SUBCHECKS:
-        nf = st[f"{name}_failed"]
-        if nf:
+        t = merged.tally(name)
+        if t.failed:
             res.passed = False
             res.reasons.append(
-                f"{labels[name]}: {nf} (cell, input) pairs fail ({st[f'{name}_violated']} violated, "
-                f"{nf - st[f'{name}_violated']} inconclusive); worst margin {mins[name]:.6g}"
+                f"{labels[name]}: {t.failed} (cell, input) pairs fail ({t.violated} violated, "
+                f"{t.inconclusive} inconclusive); worst margin {t.min_margin:.6g}"
             )
     return res
 

@@ -14,9 +14,8 @@ import warnings
 import click
 from rich.console import Console
 
-from formats.errors import guarded
-
-EXIT_PASS, EXIT_FAIL, EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL = 0, 1, 2, 3, 4
+from certifier.engine import Options
+from formats.errors import ExitCode, guarded
 
 
 class Progress:
@@ -60,6 +59,24 @@ class Progress:
                 self.console.print(f"C3 step: {done}/{total} blocks, {self.cells:,} cells, {rate:,.0f} cells/s")
 
 
+def unwritable(path: str) -> str:
+    """Why a report could not be written there (checked before any work), or ''."""
+    import os
+    from pathlib import Path
+
+    p = Path(path).resolve()
+    if not p.parent.is_dir():
+        return f"the folder {p.parent} does not exist"
+    if p.is_dir():
+        return "is a folder"
+    if not os.access(p.parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        return "is not writable"
+    return ""
+
+
+DEFAULTS = Options()  # the CLI's defaults are the engine's
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.argument("manifest", type=click.Path(dir_okay=False))
@@ -73,80 +90,83 @@ class Progress:
     "--junit", "junit_path", type=click.Path(dir_okay=False), help="Write a JUnit XML file (one test case per check)."
 )
 @click.option(
-    "--workers", type=click.IntRange(min=0), default=0, show_default=True, help="Worker processes (0: all cores)."
+    "--workers",
+    type=click.IntRange(min=0),
+    default=DEFAULTS.workers,
+    show_default=True,
+    help="Worker processes (0: all cores, or one for small jobs).",
 )
 @click.option(
-    "--chunk-size", type=click.IntRange(min=1), default=16384, show_default=True, help="Cells per block (memory bound)."
+    "--chunk-size",
+    type=click.IntRange(min=1),
+    default=DEFAULTS.chunk_size,
+    show_default=True,
+    help="Cells per block (memory bound).",
 )
 @click.option(
     "--max-pairs",
     type=click.IntRange(min=1),
-    default=300_000_000,
+    default=DEFAULTS.max_pairs,
     show_default=True,
     help="Refuse grids with more (cell, input) pairs.",
 )
 @click.option("--force", is_flag=True, help="Run even above --max-pairs.")
 @click.option("--all-checks", is_flag=True, help="Run C2 and C3 even when an earlier grid check fails.")
-@click.option("--quiet", "-q", is_flag=True, help="Only the verdict line on stderr.")
+@click.option(
+    "--checkpoint",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Record finished C3 blocks in this file; rerunning the same command resumes from it.",
+)
+@click.option("--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr.")
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 @click.version_option(package_name="nsr")
-def main(model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet, debug):
+def main(
+    model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, checkpoint, quiet, debug
+):
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
     console = Console(stderr=True, highlight=False, soft_wrap=True)
+    opts = Options(
+        workers=workers,
+        chunk_size=chunk_size,
+        max_pairs=max_pairs,
+        force=force,
+        fail_fast=not all_checks,
+        checkpoint=checkpoint,
+    )
     sys.exit(
         guarded(
-            "nsr-certify",
-            console,
-            debug,
-            lambda: _run(
-                console,
-                model,
-                manifest,
-                json_path,
-                junit_path,
-                workers,
-                chunk_size,
-                max_pairs,
-                force,
-                all_checks,
-                quiet,
-            ),
+            "nsr-certify", console, debug, lambda: _run(console, model, manifest, json_path, junit_path, opts, quiet)
         )
     )
 
 
-def _run(
-    console, model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, quiet
-) -> int:
-    from certifier.engine import Options, TooExpensive, run
+def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: bool) -> int:
+    from certifier.engine import TooExpensive, run
     from certifier.load import load
     from certifier.report import build_report, summary_lines, write_junit
     from formats.manifest import write_json_atomic
 
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
-    from pathlib import Path
 
-    for opt, path in (("--json", json_path), ("--junit", junit_path)):
-        if path and path != "-" and not Path(path).resolve().parent.is_dir():
-            console.print(
-                f"nsr-certify: {opt} {path}: the folder {Path(path).resolve().parent} does not exist", markup=False
-            )
-            return EXIT_USAGE
+    for opt, path in (("--json", json_path), ("--junit", junit_path), ("--checkpoint", opts.checkpoint)):
+        problem = unwritable(path) if path and path != "-" else ""
+        if problem:
+            console.print(f"nsr-certify: {opt} {path}: {problem}", markup=False)
+            return ExitCode.USAGE
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         loaded = load(model, manifest)
     for w in caught:
         console.print(f"nsr-certify: warning: {w.message}", markup=False)
-    say(
-        f"case {loaded.manifest.case} ({loaded.manifest.constants}), epsilon {loaded.manifest.epsilon:g}, delta {loaded.manifest.delta:g}"
-    )
-    opts = Options(workers=workers, chunk_size=chunk_size, max_pairs=max_pairs, force=force, fail_fast=not all_checks)
+    m = loaded.manifest
+    say(f"case {m.case} ({m.constants}), epsilon {m.epsilon!r}, delta {m.delta!r}")
     try:
         outcome = run(loaded, opts, say=say, progress=Progress(console, not quiet))
     except TooExpensive as exc:
         console.print(f"nsr-certify: refused: {exc}", markup=False)
-        return EXIT_USAGE
-    report = build_report(loaded, outcome, {"workers": workers, "chunk_size": chunk_size})
+        return ExitCode.USAGE
+    report = build_report(loaded, outcome, {"workers": opts.workers, "chunk_size": opts.chunk_size})
     # The verdict first, then the files: a failing write can never hide it (and is then exit 4).
     lines = summary_lines(report)
     keep = ("verdict", "warning") if quiet else ("",)
@@ -161,7 +181,7 @@ def _run(
         write_json_atomic(json_path, report)
     if junit_path:
         write_junit(junit_path, report)
-    return EXIT_PASS if outcome.passed else EXIT_FAIL
+    return ExitCode.OK if outcome.passed else ExitCode.NEGATIVE
 
 
 if __name__ == "__main__":

@@ -144,6 +144,61 @@ class TCover:
         }
 
 
+@dataclass(frozen=True)
+class Grids:
+    """The discretisation as grids, nothing enumerated: built once, right after loading, and used by C0,
+    the cost estimate, the paper's conditions and the problem the grid checks run on."""
+
+    state: AxisGrid  # over X x Xh (the T-cover's grid)
+    inputs: AxisGrid  # over Uh
+    initial: AxisGrid  # over Xh0
+    witness: AxisGrid | None  # over X0, when the witnesses are a grid
+    witness_points: np.ndarray | None
+
+    @staticmethod
+    def over(states: Box, source_states: Box, inputs: Box, source_initial: Box, initial: Box, grid) -> Grids:
+        """``grid`` is a ``formats.manifest.Grid`` (or anything with its step fields)."""
+        joint = Box(np.r_[states.low, source_states.low], np.r_[states.high, source_states.high])
+        points = None if grid.witness_points is None else np.asarray(grid.witness_points, dtype=np.float64)
+        return Grids(
+            AxisGrid.over(joint, grid.state_step),
+            AxisGrid.over(inputs, grid.input_step),
+            AxisGrid.over(source_initial, grid.initial_step),
+            None if grid.witness_step is None else AxisGrid.over(initial, grid.witness_step),
+            points,
+        )
+
+    @staticmethod
+    def of_manifest(m) -> Grids:
+        return Grids.over(m.target.states, m.source.states, m.source.inputs, m.source.initial, m.target.initial, m.grid)
+
+    @property
+    def r(self) -> float:
+        return self.state.radius
+
+    @property
+    def rho(self) -> float:
+        return self.inputs.radius
+
+    @property
+    def r0(self) -> float:
+        return self.initial.radius
+
+    @property
+    def witness_count(self) -> int:
+        return (0 if self.witness_points is None else len(self.witness_points)) + (
+            0 if self.witness is None else self.witness.size
+        )
+
+    def witnesses(self) -> np.ndarray:
+        parts = [
+            a
+            for a in (self.witness_points, None if self.witness is None else self.witness.all_centres())
+            if a is not None
+        ]
+        return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
 def witnesses(initial: Box, step: float | None, points) -> np.ndarray:
     """The witness set: explicit points, or the centres of a grid over X0 (or both)."""
     parts = []

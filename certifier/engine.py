@@ -1,42 +1,55 @@
-"""Running the checks: fail-fast order C0, C1, C2, C3, the grid checks streamed in blocks over workers.
+"""Running the checks in fail-fast order: the input checks (C0, C1), the deployment analysis, the
+estimate, then the grid checks (C2, C3 streamed in blocks over ``certifier.backends``).
 
-The verdict, every count and every margin are identical for any chunk size and worker count: blocks
-are fixed slices of the cover's enumeration, each row's arithmetic does not depend on its batch
-(formats.network evaluates in fixed-size blocks), and results merge with order-free operations
-(sums, minima, and worst rows sorted by (margin, cell index, input index)).
+The verdict, every count and every margin are identical for any chunk size, worker count, and for a run
+resumed from a checkpoint: blocks are fixed slices of the cover's enumeration, each row's arithmetic
+does not depend on its batch (formats.network evaluates in fixed-size blocks), and block results add up
+with order-free operations (``certifier.results``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from cases.system import Box
+from certifier.backends import Payload, map_blocks
 from certifier.bounds import Bounds
-from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, merge_blocks, step_block
-from certifier.cover import AxisGrid, TCover
+from certifier.checkpoint import Checkpoint, code_fingerprint
+from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, step_block
+from certifier.cover import TCover
 from certifier.crosscheck import crosscheck
 from certifier.load import Loaded, with_spec
+from certifier.results import StepResult, total
+from formats.errors import Terminated
 
 DEFAULT_MAX_PAIRS = 300_000_000
+DEFAULT_CHUNK_SIZE = 16384
+MAX_MATERIALISED = 20_000_000  # input-cell centres or witnesses held in memory at most
+TITLES = {
+    "C1": "inputs: hashes, dimensions, boxes, clamp, declared constants",
+    "C2": "initial: every source initial cell has a related witness",
+    "C3": "step: every related pair and every source input keeps the relation",
+}
 
 
 @dataclass
 class Options:
-    workers: int = 0  # 0: all cores
-    chunk_size: int = 16384
+    """How to run (never what is checked). The CLI's defaults are these."""
+
+    workers: int = 0  # 0: all cores, or one when the estimate says a pool would not pay (N: exactly N)
+    chunk_size: int = DEFAULT_CHUNK_SIZE
     max_pairs: int = DEFAULT_MAX_PAIRS
     force: bool = False
     fail_fast: bool = True
     audit_samples: int = 4000
     parallel_min_seconds: float = 3.0  # below this estimated serial time, run in-process
+    checkpoint: str | None = None  # a file of finished C3 blocks, to resume an interrupted run
 
 
 class TooExpensive(Exception):
@@ -48,9 +61,9 @@ class Outcome:
     checks: list[CheckResult]
     zb: Bounds
     kb: Bounds
-    cost: dict
-    covers: dict
-    elapsed: float
+    cost: dict = field(default_factory=dict)
+    covers: dict = field(default_factory=dict)
+    elapsed: float = 0.0
     rounding: dict | None = None  # the networks' float32 / float64 bounds (None: not reached)
     crosscheck: dict | None = None
 
@@ -58,138 +71,45 @@ class Outcome:
     def passed(self) -> bool:
         return all(c.passed for c in self.checks)
 
-
-def _steps(loaded: Loaded) -> dict:
-    m = loaded.manifest
-    tgrid = AxisGrid.over(_joint(m.target.states, m.source.states), m.grid.state_step)
-    ugrid = AxisGrid.over(m.source.inputs, m.grid.input_step)
-    return {"r": tgrid.radius, "rho": ugrid.radius}
-
-
-def _joint(a: Box, b: Box) -> Box:
-    return Box(np.r_[a.low, b.low], np.r_[a.high, b.high])
-
-
-# Worker processes rebuild the problem from the same bytes the parent read.
-_WORKER: dict = {}
-
-
-def _worker_init(
-    model_bytes: bytes, manifest_obj: dict, manifest_name: str, base: str, zb_used: float, kb_used: float
-) -> None:
-    from pathlib import Path
-
-    import cases
-    from formats.manifest import parse_manifest
-    from formats.model import parse_model
-
-    m = parse_manifest(manifest_obj, manifest_name)
-    z, k, _dims, _meta = parse_model(model_bytes)
-    pair = cases.load(m.case, m.constants or None, expect_sha256=m.source_sha256, base=Path(base))
-    _WORKER["p"] = build_problem(m, pair, z, k, zb_used, kb_used)
+    def stopped(self, t0: float) -> Outcome:
+        """The checks not reached are 'not run'."""
+        for name in list(TITLES)[len(self.checks) - 1 :]:
+            self.checks.append(CheckResult(name, TITLES[name], None, ["not run: an earlier check failed"]))
+        self.elapsed = time.perf_counter() - t0
+        return self
 
 
 def build_problem(m, pair, z, k, Lz, LK) -> Problem:
-    g = m.grid
-    return Problem.over(
-        with_spec(pair.target, m.target),
-        with_spec(pair.source, m.source),
-        z,
-        k,
-        Lz,
-        LK,
-        m.epsilon,
-        m.delta,
-        g.state_step,
-        g.input_step,
-        g.initial_step,
-        g.witness_step,
-        g.witness_points,
-    )
+    """The manifest's problem (covers, centres, rounding bounds) for the loaded pair and networks."""
+    from certifier.cover import Grids
 
-
-def _worker_block(args: tuple[int, int, int]) -> dict:
-    start, stop, chunk = args
-    return step_block(_WORKER["p"], start, stop, chunk)
-
-
-MAX_MATERIALISED = 20_000_000  # input-cell centres or witnesses held in memory at most
+    target, source = with_spec(pair.target, m.target), with_spec(pair.source, m.source)
+    grids = Grids.of_manifest(m)
+    return Problem.on(target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step)
 
 
 def cost_of(loaded: Loaded) -> dict:
     """Cover sizes from the grids alone (nothing is enumerated), in Python ints."""
-    m = loaded.manifest
-    target = with_spec(loaded.pair.target, m.target)
-    source = with_spec(loaded.pair.source, m.source)
-    tcover = TCover(target, source, m.grid.state_step, m.epsilon)
-    inputs = AxisGrid.over(source.inputs, m.grid.input_step).size
-    initial = AxisGrid.over(source.initial, m.grid.initial_step).size
-    wit = (len(m.grid.witness_points) if m.grid.witness_points is not None else 0) + (
-        AxisGrid.over(target.initial, m.grid.witness_step).size if m.grid.witness_step is not None else 0
+    m, g = loaded.manifest, loaded.grids
+    tcover = TCover(
+        with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source), m.grid.state_step, m.epsilon
     )
     return {
         "t_cover_candidates": tcover.candidates,
-        "input_cells": inputs,
-        "pairs_upper_bound": tcover.candidates * inputs,
-        "initial_cells": initial,
-        "witnesses": wit,
-        "initial_pairs": initial * wit,
+        "input_cells": g.inputs.size,
+        "pairs_upper_bound": tcover.candidates * g.inputs.size,
+        "initial_cells": g.initial.size,
+        "witnesses": g.witness_count,
+        "initial_pairs": g.initial.size * g.witness_count,
     }
 
 
 def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> tuple[Problem, dict]:
-    m = loaded.manifest
-    p = build_problem(m, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
+    p = build_problem(loaded.manifest, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
     return p, cost_of(loaded)
 
 
-def run(
-    loaded: Loaded,
-    opts: Options,
-    say: Callable[[str], None] = lambda s: None,
-    progress: Callable[[int, int, int], None] | None = None,
-) -> Outcome:
-    """Run the checks; ``say`` receives diagnostics, ``progress(done_blocks, total, cells)``."""
-    t0 = time.perf_counter()
-    checks: list[CheckResult] = []
-    c0, zb, kb = check_c0(loaded, _steps(loaded))
-    checks.append(c0)
-    names = [
-        ("C1", "inputs: hashes, dimensions, boxes, clamp, declared constants"),
-        ("C2", "initial: every source initial cell has a related witness"),
-        ("C3", "step: every related pair and every source input keeps the relation"),
-    ]
-
-    def stop_here() -> Outcome:
-        for name, title in names[len(checks) - 1 :]:
-            checks.append(CheckResult(name, title, None, ["not run: an earlier check failed"]))
-        return Outcome(
-            checks,
-            zb,
-            kb,
-            cost,
-            covers,
-            time.perf_counter() - t0,
-            deployment.get("rounding"),
-            deployment.get("crosscheck"),
-        )
-
-    deployment: dict = {}
-
-    cost: dict = {}
-    covers: dict = {}
-    if not c0.passed and opts.fail_fast:
-        return stop_here()
-    c1 = check_c1(loaded, opts.audit_samples)
-    checks.append(c1)
-    if not c1.passed:  # nothing below is meaningful with wrong inputs
-        return stop_here()
-    cost = cost_of(loaded)
-    say(
-        f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
-        f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "
-        f"{cost['witnesses']:,} witnesses"
-    )
+def refuse_if_too_expensive(cost: dict, opts: Options) -> None:
     too_big = [
         f"{cost['pairs_upper_bound']:,} (cell, input) pairs" if cost["pairs_upper_bound"] > opts.max_pairs else "",
         f"{cost['initial_pairs']:,} (initial cell, witness) pairs" if cost["initial_pairs"] > opts.max_pairs else "",
@@ -205,24 +125,10 @@ def run(
             raise TooExpensive(
                 f"{cost[key]:,} {key.replace('_', ' ')} is more than nsr holds in memory ({MAX_MATERIALISED:,})"
             )
-    p, cost = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
-    deployment["rounding"] = p.rounding.to_json()
-    say(
-        f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "
-        f"z's float64 evaluation within {p.z_error:.3g}"
-    )
-    deployment["crosscheck"] = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
-    covers = {
-        "t_cover": p.tcover.to_json(),
-        "input_cover": {**p.ugrid.to_json(), "cells": len(p.ucentres)},
-        "initial_cover": {**p.s0grid.to_json(), "cells": p.s0grid.size},
-        "witnesses": len(p.witnesses),
-    }
-    blocks = p.tcover.blocks(opts.chunk_size)
-    # Calibrate before the heavy work: one C3 block, and z on one chunk of (initial cell, witness) rows.
-    tc = time.perf_counter()
-    first = step_block(p, *blocks[0], opts.chunk_size)
-    dt = max(time.perf_counter() - tc, 1e-6)
+
+
+def estimate(p: Problem, cost: dict, blocks: list, opts: Options, first_seconds: float) -> tuple[int, float, float]:
+    """(workers, estimated seconds, of which C2) from one timed C3 block and z on one chunk of C2 rows."""
     rows = min(cost["initial_pairs"], opts.chunk_size)
     tz = time.perf_counter()
     if rows:
@@ -231,49 +137,128 @@ def run(
     c2_est = (time.perf_counter() - tz) * cost["initial_pairs"] / max(rows, 1)
     workers = opts.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(blocks) - 1)) if len(blocks) > 1 else 1
-    if dt * (len(blocks) - 1) < opts.parallel_min_seconds:  # starting worker processes would cost more than it saves
-        workers = 1
-    est = dt * (len(blocks) - 1) / workers + c2_est
-    cost["estimated_seconds"] = round(est, 1)
-    say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
-    c2 = check_c2(p, opts.chunk_size)
-    checks.append(c2)
-    if not c2.passed and opts.fail_fast:
-        return stop_here()
-    results = [first]
-    if progress:
-        progress(1, len(blocks), first["stats"]["cells"])
-    rest = [(a, b, opts.chunk_size) for a, b in blocks[1:]]
-    if workers == 1 or not rest:
-        for i, args in enumerate(rest):
-            results.append(step_block(p, *args))
-            if progress:
-                progress(i + 2, len(blocks), results[-1]["stats"]["cells"])
-    else:
-        saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-        os.environ.update({k: "1" for k in saved})
-        try:
-            ctx = mp.get_context("spawn")
-            init = (
-                loaded.model_bytes,
-                json.loads(loaded.manifest_text),
-                loaded.manifest_path.name,
-                str(loaded.manifest_path.resolve().parent),
-                zb.used,
-                kb.used,
-            )
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init) as ex:
-                for i, res in enumerate(ex.map(_worker_block, rest, chunksize=max(1, len(rest) // (workers * 32)))):
-                    results.append(res)
-                    if progress:
-                        progress(i + 2, len(blocks), res["stats"]["cells"])
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
-    checks.append(c3_result(merge_blocks(results)))
-    return Outcome(
-        checks, zb, kb, cost, covers, time.perf_counter() - t0, deployment["rounding"], deployment["crosscheck"]
+    if not opts.workers and first_seconds * (len(blocks) - 1) < opts.parallel_min_seconds:
+        workers = 1  # by default, no pool where starting it would cost more than it saves
+    return workers, first_seconds * (len(blocks) - 1) / workers + c2_est, c2_est
+
+
+def checkpoint_for(loaded: Loaded, opts: Options, blocks: int) -> Checkpoint | None:
+    if not opts.checkpoint:
+        return None
+    key = {
+        "model_sha256": loaded.model_sha256,
+        "manifest_sha256": loaded.manifest_sha256,
+        "case_sha256": loaded.case_sha256,
+        "code": code_fingerprint(),
+        "chunk_size": opts.chunk_size,
+        "blocks": blocks,
+    }
+    return Checkpoint(opts.checkpoint, key)
+
+
+def grid_step(
+    loaded: Loaded,
+    p: Problem,
+    blocks: list,
+    workers: int,
+    opts: Options,
+    done: dict[int, StepResult],
+    ckpt: Checkpoint | None,
+    progress: Callable[[int, int, int], None] | None,
+) -> StepResult:
+    """C3 over every block not in ``done``; each finished block is recorded in the checkpoint."""
+    tasks = {i: (a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i not in done}
+    payload = Payload(
+        loaded.model_bytes,
+        json.loads(loaded.manifest_text),
+        loaded.manifest_path.name,
+        str(loaded.manifest_path.resolve().parent),
+        p.Lz,
+        p.LK,
     )
+    results = dict(done)
+    if progress:
+        progress(len(results), len(blocks), sum(r.cells for r in results.values()))
+    try:
+        with contextlib.closing(map_blocks(p, payload, tasks, workers)) as stream:
+            for i, res in stream:
+                results[i] = res
+                if ckpt:
+                    ckpt.record(i, res)
+                if progress:
+                    progress(len(results), len(blocks), res.cells)
+    except (KeyboardInterrupt, Terminated) as exc:
+        if ckpt:
+            raise type(exc)(
+                f"{len(results)} of {len(blocks)} blocks are saved in {ckpt.path}; rerun the same command to resume"
+            ) from None
+        raise
+    return total(results[i] for i in range(len(blocks)))
+
+
+def run(
+    loaded: Loaded,
+    opts: Options,
+    say: Callable[[str], None] = lambda s: None,
+    progress: Callable[[int, int, int], None] | None = None,
+) -> Outcome:
+    """Run the checks; ``say`` receives diagnostics, ``progress(done_blocks, total, cells)``."""
+    t0 = time.perf_counter()
+    c0, zb, kb = check_c0(loaded)
+    out = Outcome([c0], zb, kb)
+    if not c0.passed and opts.fail_fast:
+        return out.stopped(t0)
+    c1 = check_c1(loaded, opts.audit_samples)
+    out.checks.append(c1)
+    if not c1.passed:  # nothing below is meaningful with wrong inputs
+        return out.stopped(t0)
+
+    cost = cost_of(loaded)
+    say(
+        f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
+        f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "
+        f"{cost['witnesses']:,} witnesses"
+    )
+    refuse_if_too_expensive(cost, opts)
+    p, _ = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
+    out.rounding = p.rounding.to_json()
+    say(
+        f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "
+        f"z's float64 evaluation within {p.z_error:.3g}"
+    )
+    out.crosscheck = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
+    out.cost = cost
+    out.covers = {
+        "t_cover": p.tcover.to_json(),
+        "input_cover": {**p.ugrid.to_json(), "cells": len(p.ucentres)},
+        "initial_cover": {**p.s0grid.to_json(), "cells": p.s0grid.size},
+        "witnesses": len(p.witnesses),
+    }
+
+    blocks = p.tcover.blocks(opts.chunk_size)
+    ckpt = checkpoint_for(loaded, opts, len(blocks))
+    done = ckpt.open() if ckpt else {}
+    try:
+        if 0 not in done:  # calibrate on the first block (it counts: nothing is computed twice)
+            tc = time.perf_counter()
+            done[0] = step_block(p, *blocks[0], opts.chunk_size)
+            if ckpt:
+                ckpt.record(0, done[0])
+            first_seconds = max(time.perf_counter() - tc, 1e-6)
+        else:
+            first_seconds = 0.0
+            say(f"resuming from {ckpt.path}: {len(done):,} of {len(blocks):,} blocks already done")
+        workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds)
+        cost["estimated_seconds"] = round(est, 1)
+        say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
+        c2 = check_c2(p, opts.chunk_size)
+        out.checks.append(c2)
+        if not c2.passed and opts.fail_fast:
+            return out.stopped(t0)
+        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress)
+    finally:
+        if ckpt:
+            ckpt.close()
+    out.checks.append(c3_result(merged))
+    out.elapsed = time.perf_counter() - t0
+    return out

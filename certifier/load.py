@@ -16,6 +16,7 @@ from pathlib import Path
 import cases
 from cases.registry import CaseHashMismatch
 from cases.system import Pair, System
+from certifier.cover import Grids
 from formats.errors import FormatError
 from formats.manifest import Manifest, SystemSpec, read_manifest
 from formats.model import read_model
@@ -35,6 +36,7 @@ class Loaded:
     model_dims: dict[str, int]
     pair: Pair | None  # None: the case file does not match the manifest and was not executed
     case_sha256: str
+    grids: Grids
     case_file: str = ""
     manifest_text: str = ""
 
@@ -80,6 +82,7 @@ def load(model_path: str | Path, manifest_path: str | Path) -> Loaded:
         model_dims=dims,
         pair=pair,
         case_sha256=case_sha,
+        grids=Grids.of_manifest(manifest),
         case_file=case_file,
         manifest_text=raw.decode("utf-8"),
     )

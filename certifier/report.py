@@ -83,10 +83,7 @@ def paper_conditions(loaded: Loaded, outcome: Outcome) -> dict:
     m = loaded.manifest
     eta, gamma = m.training.get("eta"), m.training.get("gamma")
     t, s = m.target.lipschitz, m.source.lipschitz
-    from certifier.engine import _steps
-
-    st = _steps(loaded)
-    e, eh = 2 * st["r"], 2 * st["rho"]
+    e, eh = 2 * loaded.grids.r, 2 * loaded.grids.rho
     LV, LK = outcome.zb.used / 4.0, outcome.kb.used
     lip1 = t.h * (t.x * e / 2 + t.u * LK * max(e / 2, eh / 2)) + s.h * (s.x * e / 2 + s.u * eh / 2)
     lip15 = LV * (max(t.x, s.x) * e / 2 + max(t.u * LK * e / 2, s.u * eh / 2))

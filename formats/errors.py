@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from enum import IntEnum
+
 
 class FormatError(ValueError):
     """A file that nsr cannot read or does not understand.
@@ -21,7 +23,20 @@ class FormatError(ValueError):
         return f"{self.file}: {where}{self.message}"
 
 
-EXIT_USAGE, EXIT_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 2, 3, 4, 130
+class ExitCode(IntEnum):
+    """The exit codes of every nsr command (one place; docs and README list them)."""
+
+    OK = 0  # certified / exported / no constant refuted / no violation
+    NEGATIVE = 1  # not certified / a constant refuted / a violation found
+    USAGE = 2  # bad options, or refused as too expensive
+    BAD_INPUT = 3  # a file or case nsr cannot read or does not understand
+    INTERNAL = 4  # a bug, or code nsr called failing in a way no input check caught
+    INTERRUPTED = 130  # SIGINT (Ctrl-C)
+    TERMINATED = 143  # SIGTERM
+
+
+class Terminated(BaseException):
+    """Raised in the main process on SIGTERM, so that workers are stopped and the exit code is 143."""
 
 
 def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseException], ...] = ()) -> int:
@@ -31,22 +46,37 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
     raised by code the command called (a case's dynamics, say) included: internal (4, traceback only with
     --debug). Only the body's own return value can be 0, so exit 0 always comes with a verdict.
     ``console`` is the command's stderr console (anything with ``print``)."""
+    import signal
+
+    def _terminate(signum, frame):
+        raise Terminated()
+
     try:
-        return fn()
+        previous = signal.signal(signal.SIGTERM, _terminate)
+    except ValueError:  # not the main thread (a test runner): leave SIGTERM alone
+        previous = None
+    try:
+        return ExitCode(fn())
     except FormatError as exc:
         console.print(f"{tool}: bad input: {exc}", markup=False)
-        return EXIT_INPUT
+        return ExitCode.BAD_INPUT
     except usage_errors as exc:
         console.print(f"{tool}: {exc}", markup=False)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        console.print(f"{tool}: interrupted", markup=False)
-        return EXIT_INTERRUPTED
+        return ExitCode.USAGE
+    except KeyboardInterrupt as exc:
+        console.print(f"{tool}: interrupted (SIGINT)" + (f"; {exc}" if str(exc) else ""), markup=False)
+        return ExitCode.INTERRUPTED
+    except Terminated as exc:
+        console.print(f"{tool}: terminated (SIGTERM)" + (f"; {exc}" if str(exc) else ""), markup=False)
+        return ExitCode.TERMINATED
     except SystemExit as exc:
         console.print(f"{tool}: internal error: something called sys.exit({exc.code!r}) before a verdict", markup=False)
-        return EXIT_INTERNAL
+        return ExitCode.INTERNAL
     except BaseException as exc:  # noqa: BLE001 - one line, then a distinct exit code
         if debug:
             console.print_exception()
         console.print(f"{tool}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
-        return EXIT_INTERNAL
+        return ExitCode.INTERNAL
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)

@@ -122,7 +122,9 @@ class _Fields:
 
     def sub(self, key: str, optional: bool = False) -> _Fields | None:
         v = self.raw(key, optional)
-        return None if v is None else _Fields(self.file, v, self._p(key))
+        if v is None and optional:
+            return None
+        return _Fields(self.file, v, self._p(key))
 
     def string(self, key: str, optional: bool = False) -> str | None:
         v = self.raw(key, optional)
@@ -136,8 +138,8 @@ class _Fields:
         v = self.raw(key, optional)
         if v is None and optional:
             return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise FormatError(self.file, self._p(key), f"must be a finite number, got {json.dumps(v)}")
+        if not _finite_number(v):
+            raise FormatError(self.file, self._p(key), f"must be a finite number, got {_show(v)}")
         if positive and not v > 0:
             raise FormatError(self.file, self._p(key), f"must be > 0, got {v}")
         if nonneg and not v >= 0:
@@ -146,14 +148,8 @@ class _Fields:
 
     def vector(self, key: str) -> np.ndarray:
         v = self.raw(key)
-        if (
-            not isinstance(v, list)
-            or not v
-            or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in v)
-        ):
-            raise FormatError(
-                self.file, self._p(key), f"must be a non-empty list of finite numbers, got {json.dumps(v)}"
-            )
+        if not isinstance(v, list) or not v or not all(_finite_number(a) for a in v):
+            raise FormatError(self.file, self._p(key), f"must be a non-empty list of finite numbers, got {_show(v)}")
         return np.asarray(v, dtype=np.float64)
 
     def box(self, key: str) -> Box:
@@ -166,7 +162,61 @@ class _Fields:
         if bad.size:
             i = int(bad[0])
             raise FormatError(self.file, f"{b._p('low')}[{i}]", f"= {lo[i]} is above high[{i}] = {hi[i]}")
+        with np.errstate(over="ignore"):
+            wide = np.nonzero(~np.isfinite(hi - lo) | (np.maximum(np.abs(lo), np.abs(hi)) > MAX_COORDINATE))[0]
+        if wide.size:
+            i = int(wide[0])
+            raise FormatError(
+                self.file,
+                b.path,
+                f"coordinate {i} reaches beyond +-{MAX_COORDINATE:g} (float64 arithmetic on it would overflow)",
+            )
         return Box(lo, hi)
+
+
+MAX_COORDINATE = 1e150  # box coordinates beyond this make squares and products of them overflow
+MAX_CELLS_PER_DIMENSION = 2**40  # cell indices stay exact integers in int64 and float64
+
+
+def _finite_number(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def _show(v: Any) -> str:
+    text = json.dumps(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_steps(file: str, m: Manifest) -> None:
+    """Each step against the boxes it divides: the cell count along every dimension, in Python ints."""
+    g = m.grid
+    steps = [
+        (
+            "grid.state_step",
+            g.state_step,
+            [("systems.target.states", m.target.states), ("systems.source.states", m.source.states)],
+        ),
+        ("grid.input_step", g.input_step, [("systems.source.inputs", m.source.inputs)]),
+        ("grid.initial_step", g.initial_step, [("systems.source.initial", m.source.initial)]),
+        ("grid.witnesses.step", g.witness_step, [("systems.target.initial", m.target.initial)]),
+    ]
+    for field_, step, boxes in steps:
+        if step is None:
+            continue
+        for name, box in boxes:
+            for i, width in enumerate((box.high - box.low).tolist()):
+                cells = math.ceil(width / step) if width / step < float(MAX_CELLS_PER_DIMENSION) else None
+                if cells is None:
+                    raise FormatError(
+                        file,
+                        field_,
+                        f"= {step!r} divides {name} coordinate {i} (width {width!r}) into more than 2**40 cells",
+                    )
 
 
 def _system(f: _Fields) -> SystemSpec:
@@ -231,9 +281,12 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
         if not isinstance(val, dict):
             raise FormatError(file, key, "must be an object")
     for key, val in claims.items():
-        if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float))):
-            raise FormatError(file, f"claims.{key}", f"must be a number, got {json.dumps(val)}")
-    return Manifest(
+        if val is not None and not _finite_number(val):
+            raise FormatError(file, f"claims.{key}", f"must be a finite number, got {_show(val)}")
+    for key in ("eta", "gamma"):  # the paper's conditions in the report use them
+        if training.get(key) is not None and not _finite_number(training[key]):
+            raise FormatError(file, f"training.{key}", f"must be a finite number or null, got {_show(training[key])}")
+    manifest = Manifest(
         case=pair.string("case") or "",
         constants=pair.string("constants") or "",
         source_sha256=_hex(pair, "source_sha256"),
@@ -255,6 +308,8 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
         provenance=provenance,
         format_version=str(top.raw("format_version")),
     )
+    _check_steps(file, manifest)
+    return manifest
 
 
 def read_manifest(path: str | Path) -> Manifest:

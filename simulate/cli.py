@@ -46,7 +46,7 @@ def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug
 
 def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_plot) -> int:
     from certifier.load import load
-    from formats.errors import FormatError
+    from formats.errors import ExitCode, FormatError
     from formats.manifest import write_json_atomic
     from simulate.run import simulate
 
@@ -134,9 +134,9 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
             markup=False,
         )
         console.print(json.dumps(v), markup=False)
-        return 1
+        return ExitCode.NEGATIVE
     console.print("no violation found", style="bold green", markup=False)
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

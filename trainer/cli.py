@@ -60,45 +60,47 @@ def main(
     debug,
 ):
     """Train a neural simulation relation for CASE (default: demo) and export it to --out."""
-    import cases
-    from formats.errors import FormatError
+    from formats.errors import guarded
 
     console = Console(stderr=True, highlight=False, soft_wrap=True)
-    try:
-        from trainer.config import load_config
+    overrides = dict(
+        constants=constants,
+        seed=seed,
+        epsilon=epsilon,
+        state_step=state_step,
+        input_step=input_step,
+        initial_step=initial_step,
+        max_minutes=max_minutes,
+        max_rounds=max_rounds,
+        device=device,
+    )
 
-        overrides = dict(
-            constants=constants,
-            seed=seed,
-            epsilon=epsilon,
-            state_step=state_step,
-            input_step=input_step,
-            initial_step=initial_step,
-            max_minutes=max_minutes,
-            max_rounds=max_rounds,
-            device=device,
-        )
+    def body() -> int:
+        import cases
+        from formats.errors import ExitCode
+        from trainer.config import SettingError, load_config
+
         cfg = load_config(case, config_file, preset, overrides)
-        pair = cases.load(cfg.case, cfg.constants)
-    except cases.CaseError as exc:
-        console.print(f"nsr-train: {exc}", markup=False)
-        sys.exit(2)
-    except FormatError as exc:
-        console.print(f"nsr-train: bad input: {exc}", markup=False)
-        sys.exit(3)
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        console.print("nsr-train: needs torch, the 'train' extra: pip install 'nsr[train]'", markup=False)
-        sys.exit(2)
-    from formats.errors import guarded
+        try:
+            pair = cases.load(cfg.case, cfg.constants)
+        except cases.CaseError as exc:  # the CASE argument names nothing usable: a usage error
+            raise SettingError(str(exc)) from None
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            console.print(
+                "nsr-train: needs torch, the 'train' extra: pip install -e '.[train]' in a clone of nsr", markup=False
+            )
+            return ExitCode.USAGE
+        return _run(console, cfg, pair, Path(out_dir), resume, quiet)
+
     from trainer.config import SettingError
 
-    body = lambda: _run(console, cfg, pair, Path(out_dir), resume, quiet)  # noqa: E731
     sys.exit(guarded("nsr-train", console, debug, body, usage_errors=(SettingError,)))
 
 
 def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> int:
+    from formats.errors import ExitCode
     from trainer.export import export
     from trainer.train import train
 
@@ -106,7 +108,7 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
     ckpt = out / "checkpoint.pt"
     if resume and not ckpt.is_file():
         console.print(f"nsr-train: --resume: no checkpoint at {ckpt}", markup=False)
-        return 2
+        return ExitCode.USAGE
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
     from trainer.train import resolve_device
 
@@ -162,7 +164,7 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
     )
     say(f"trained in {minutes:.1f} min; {state}. Wrote {model_path} and {manifest_path}")
     say(f"verdicts come from the certifier: nsr-certify {model_path} {manifest_path}")
-    return 0
+    return ExitCode.OK
 
 
 if __name__ == "__main__":

@@ -6,7 +6,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tomllib
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, packaged (a conditional dependency)
+    import tomli as tomllib
 
 from formats.errors import FormatError
 

@@ -264,10 +264,9 @@ class Trainer:
         failed, pairs, fails = 0, 0, []
         for a, b in self.round_blocks:
             res = step_block(p, a, b, cfg.chunk_size, collect=collect)
-            st = res["stats"]
-            failed += max(st["b_domain_failed"], st["c_output_failed"], st["d_relation_failed"])
-            pairs += st["pairs"] - st["exempt"]
-            fails.extend(res["failures"])
+            failed += res.failed_pairs
+            pairs += res.pairs - res.exempt
+            fails.extend(res.failures)
         F = np.concatenate(fails) if fails else np.zeros((0, t.n + s.n + s.m))
         if len(F) > collect:
             F = F[self.rng.choice(len(F), collect, replace=False)]

@@ -1,0 +1,160 @@
+"""Runs as a CI system sees them: resuming from a checkpoint, Ctrl-C and SIGTERM (no orphans), reports
+that cannot be written, and bad input of every kind exiting 3 with one line (issue 11)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from conftest import build_linear
+
+from certifier.cli import main
+from formats.errors import ExitCode
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+def nsr_certify(*args, **kw) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "certifier.cli", *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+        cwd=kw.get("cwd", ROOT),
+    )
+
+
+def without_meta(path: Path) -> dict:
+    doc = json.loads(path.read_text())
+    doc.pop("meta")
+    return doc
+
+
+def wait_for(cond, timeout: float = 120.0) -> None:
+    t0 = time.time()
+    while not cond():
+        if time.time() - t0 > timeout:
+            raise TimeoutError
+        time.sleep(0.05)
+
+
+def children(pid: int) -> list[int]:
+    out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+    return [int(v) for v in out.split()]
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return stat.exists() and stat.read_text().split()[2] != "Z"
+
+
+def test_an_interrupted_run_resumes_to_the_same_report(tmp_path):
+    model, manifest = build_linear(tmp_path)
+    whole = tmp_path / "whole.json"
+    assert (
+        CliRunner()
+        .invoke(main, [str(model), str(manifest), "--workers", "1", "--chunk-size", "500", "--json", str(whole)])
+        .exit_code
+        == 0
+    )
+    ckpt, report = tmp_path / "run.ckpt", tmp_path / "r.json"
+    args = (model, manifest, "--workers", "1", "--chunk-size", "500", "--checkpoint", ckpt, "--json", report)
+    proc = nsr_certify(*args)
+    wait_for(lambda: ckpt.exists() and len(ckpt.read_text().splitlines()) >= 4)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == ExitCode.INTERRUPTED, err
+    assert "rerun the same command to resume" in err and not report.exists()
+    saved = len(ckpt.read_text().splitlines()) - 1
+    res = CliRunner().invoke(main, [str(a) for a in args])
+    assert res.exit_code == 0, res.output
+    assert f"resuming from {ckpt}: {saved:,}" in res.output
+    assert without_meta(report) == without_meta(whole)
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path):
+    model, manifest = build_linear(tmp_path)
+    ckpt = tmp_path / "run.ckpt"
+    ok = CliRunner().invoke(main, [str(model), str(manifest), "--workers", "1", "--checkpoint", str(ckpt), "-q"])
+    assert ok.exit_code == 0
+    res = CliRunner().invoke(
+        main, [str(model), str(manifest), "--workers", "1", "--chunk-size", "999", "--checkpoint", str(ckpt)]
+    )
+    assert res.exit_code == 3 and "belongs to another run" in res.output
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, ExitCode.TERMINATED), (signal.SIGINT, ExitCode.INTERRUPTED)])
+def test_a_signal_stops_every_worker(tmp_path, sig, code):
+    model, manifest = build_linear(tmp_path, grid=dict(state_step=0.01))
+    proc = nsr_certify(model, manifest, "--workers", "2", "--chunk-size", "2000", "--quiet")
+    wait_for(lambda: len(children(proc.pid)) >= 2)
+    time.sleep(1.0)
+    workers = children(proc.pid)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert "Traceback" not in err
+    wait_for(lambda: not any(alive(w) for w in workers), timeout=10)
+
+
+def test_an_unwritable_report_is_refused_before_any_work(tmp_path):
+    model, manifest = build_linear(tmp_path)
+    (tmp_path / "afile").write_text("")
+    for opt in ("--json", "--junit", "--checkpoint"):
+        res = CliRunner().invoke(main, [str(model), str(manifest), opt, str(tmp_path / "afile" / "r")])
+        assert res.exit_code == 2 and "does not exist" in res.output and "verdict" not in res.output
+
+
+def _manifest_with(tmp_path, change):
+    model, manifest = build_linear(tmp_path)
+    obj = json.loads(manifest.read_text())
+    change(obj)
+    manifest.write_text(json.dumps(obj) if not isinstance(obj, str) else obj)
+    return model, manifest
+
+
+BAD = {
+    "null object": (lambda o: o.__setitem__("grid", None), "grid must be an object"),
+    "huge integer": (lambda o: o.__setitem__("epsilon", 10**400), "epsilon must be a finite number"),
+    "tiny step": (lambda o: o["grid"].__setitem__("state_step", 1e-308), "into more than 2**40 cells"),
+    "huge box": (lambda o: o["systems"]["target"]["states"].__setitem__("low", [-1e308, -1.0]), "reaches beyond"),
+    "text eta": (lambda o: o["training"].__setitem__("eta", "small"), "training.eta must be a finite number"),
+    "null pair": (lambda o: o.__setitem__("pair", None), "pair must be an object"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD))
+def test_bad_manifest_values_are_exit_3_with_one_line(tmp_path, name):
+    change, words = BAD[name]
+    model, manifest = _manifest_with(tmp_path, change)
+    res = CliRunner().invoke(main, [str(model), str(manifest)])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 3 and len(lines) == 1 and words in lines[0], res.output
+
+
+def test_nsr_audit_on_raising_dynamics_is_exit_4_with_one_line(tmp_path):
+    from cases.cli import main as audit
+
+    case = tmp_path / "raising.py"
+    case.write_text(
+        "import dataclasses\nimport cases\n\n"
+        "def step(x, u, xp):\n    raise RuntimeError('boom')\n\n"
+        "def make():\n    p = cases.load('linear')\n"
+        "    return dataclasses.replace(p, target=dataclasses.replace(p.target, step_fn=step))\n"
+    )
+    res = CliRunner().invoke(audit, [f"{case}:make", "--samples", "100"])
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert res.exit_code == 4 and len(lines) == 1 and "RuntimeError: boom" in lines[0]
