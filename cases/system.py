@@ -164,6 +164,14 @@ class System:
         return self.output_fn(x, xp)
 
 
+def closed_loop_step(target: System, source: System, interface, x: Any, xh: Any, uh: Any, xp: ArrayModule = np):
+    """One step of both systems under the interface, the one place it is written (the checks, the
+    trainer and the simulator use it): u = K(x, xh, uh), y = f(x, u), yh = fh(xh, uh).
+    ``interface(x, xh, uh)`` is K in whatever form the caller has (a network, onnxruntime, torch)."""
+    u = interface(x, xh, uh)
+    return u, target.step(x, u, xp), source.step(xh, uh, xp)
+
+
 def projection(coords: tuple[int, ...]) -> Projection:
     """The output map ``x -> x[:, coords]`` (Lipschitz constant 1 in the infinity norm)."""
     return Projection(tuple(coords))

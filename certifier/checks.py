@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cases.audit import audit_system
-from cases.system import System
+from cases.system import System, closed_loop_step
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
 from certifier.cover import AxisGrid, Grids, TCover
@@ -138,6 +138,10 @@ class Problem:
 
     def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
+
+    def interface(self, x: np.ndarray, xh: np.ndarray, uh: np.ndarray) -> np.ndarray:
+        """K in float64, as the checks evaluate it."""
+        return self.k.forward(np.concatenate([x, xh, uh], axis=1))
 
 
 def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
@@ -439,9 +443,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         ci = np.repeat(rows, J)
         uj = np.tile(np.arange(J), len(rows))
         x, xh, uh = X[ci], XH[ci], p.ucentres[uj]
-        k = p.k.forward(np.concatenate([x, xh, uh], axis=1))
-        y = t.step(x, k, np)
-        yh = s.step(xh, uh, np)
+        k, y, yh = closed_loop_step(t, s, p.interface, x, xh, uh)
         y_round = M.case_rounding(y, x, k)
         yh_round = M.case_rounding(yh, xh, uh)
         # Exempt only when the whole box B(yh, rho_hat) misses Xh with margin, and yh is finite (an

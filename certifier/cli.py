@@ -6,16 +6,23 @@ Exit codes: 0 certified, 1 not certified, 2 usage (or refused as too expensive),
 
 from __future__ import annotations
 
-import json
-import sys
-import time
-import warnings
+import os
 
-import click
-from rich.console import Console
+# One BLAS thread unless the user says otherwise: nsr's matrices are small, parallelism is --workers, and
+# on a busy machine BLAS threads oversubscribe the cores (set before numpy is first imported).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from certifier.engine import Options
-from formats.errors import ExitCode, guarded
+import json  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+
+import click  # noqa: E402
+from rich.console import Console  # noqa: E402
+
+from certifier.engine import Options  # noqa: E402
+from formats.errors import ExitCode, guarded  # noqa: E402
 
 
 class Progress:

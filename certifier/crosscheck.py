@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cases.system import closed_loop_step
 from formats.errors import FormatError
 from formats.model import onnxruntime_forward
 
@@ -76,8 +77,8 @@ def sample_points(p, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         x, xh, uh = X[ci], XH[ci], p.ucentres[cj]
         ks.append(np.concatenate([x, xh, uh], axis=1))
         with np.errstate(all="ignore"):
-            k = p.k.forward(ks[-1])
-            succ = np.concatenate([p.target.step(x, k, np), p.source.step(xh, uh, np)], axis=1)
+            _, y, yh = closed_loop_step(p.target, p.source, p.interface, x, xh, uh)
+            succ = np.concatenate([y, yh], axis=1)
         zs.append(succ[_inside(succ, zbox.low, zbox.high)])
     cells = _spread(p.s0grid.size, INITIAL_CELLS)
     c = p.s0grid.centres(np.stack(np.unravel_index(cells, tuple(p.s0grid.counts)), axis=-1))

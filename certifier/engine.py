@@ -104,9 +104,13 @@ def cost_of(loaded: Loaded) -> dict:
     }
 
 
-def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> tuple[Problem, dict]:
-    p = build_problem(loaded.manifest, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
-    return p, cost_of(loaded)
+def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> Problem:
+    """The loaded certificate's problem, on the grids built at loading."""
+    m = loaded.manifest
+    target, source = with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source)
+    return Problem.on(
+        target, source, loaded.z, loaded.k, zb.used, kb.used, m.epsilon, m.delta, loaded.grids, m.grid.state_step
+    )
 
 
 def refuse_if_too_expensive(cost: dict, opts: Options) -> None:
@@ -220,7 +224,7 @@ def run(
         f"{cost['witnesses']:,} witnesses"
     )
     refuse_if_too_expensive(cost, opts)
-    p, _ = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
+    p = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
     out.rounding = p.rounding.to_json()
     say(
         f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "

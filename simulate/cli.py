@@ -19,22 +19,25 @@ from rich.console import Console
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.argument("manifest", type=click.Path(dir_okay=False))
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
-@click.option("--runs", type=click.IntRange(min=1), default=100, show_default=True)
-@click.option("--steps", type=click.IntRange(min=1), default=200, show_default=True)
+@click.option(
+    "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder for traces, summary and figures."
+)
+@click.option("--runs", type=click.IntRange(min=1), default=100, show_default=True, help="Closed-loop runs.")
+@click.option("--steps", type=click.IntRange(min=1), default=200, show_default=True, help="Steps per run.")
 @click.option(
     "--inputs",
     "mode",
     type=click.Choice(["controller", "random", "adversarial"]),
     default="controller",
     show_default=True,
+    help="Source inputs: the case's controller, uniform random, or a greedy adversary (the falsifier).",
 )
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of initial states and inputs.")
 @click.option(
     "--keep", type=click.IntRange(min=1), default=20, show_default=True, help="Runs whose traces are saved and plotted."
 )
 @click.option("--no-plot", is_flag=True, help="Skip the figures (they need the plot extra).")
-@click.option("--debug", is_flag=True)
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug):
     """Simulate the closed loop of a certificate's interface and look for violations."""
     from formats.errors import guarded
@@ -114,7 +117,8 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
             figs = [str(p) for p in figures(res, eps, out, loaded.pair.target.state_names)]
         except ImportError:
             console.print(
-                "nsr-simulate: matplotlib is not installed (pip install 'nsr[plot]'): no figures", markup=False
+                "nsr-simulate: matplotlib is not installed (pip install -e '.[plot]' in a clone of nsr): no figures",
+                markup=False,
             )
     summary["figures"] = figs
     write_json_atomic(out / "summary.json", summary)

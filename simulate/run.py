@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cases.system import closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import best_witnesses
 from certifier.engine import build_problem
@@ -85,6 +86,13 @@ class Session:
         self.seconds += time.perf_counter() - t
         self.calls += 1
         return z[:, 0].astype(np.float64), k.astype(np.float64)
+
+    def interface(self, x, xh, uh) -> np.ndarray:
+        """K as deployed (onnxruntime, float32); ``last_seconds`` is how long the call took."""
+        t = time.perf_counter()
+        k = self.run(x, xh, uh)[1]
+        self.last_seconds = time.perf_counter() - t
+        return k
 
 
 def initial_witnesses(loaded: Loaded, xh0: np.ndarray) -> np.ndarray:
@@ -178,18 +186,15 @@ def simulate(
             C = len(cand)
             xr, xhr = np.repeat(xa, C, 0), np.repeat(xha, C, 0)
             ur = np.tile(cand, (len(ids), 1))
-            _, kr = sess.run(xr, xhr, ur)
-            yr, yhr = target.step(xr, kr, np), source.step(xhr, ur, np)
+            _, yr, yhr = closed_loop_step(target, source, sess.interface, xr, xhr, ur)
             zr, _ = sess.run(yr, yhr, ur)
             er = np.max(np.abs(target.output(yr, np) - source.output(yhr, np)), axis=1)
             inside = np.all((yhr >= source.states.low) & (yhr <= source.states.high), axis=1)
             score = np.where(inside, er - 1e-6 * np.tanh(zr), -np.inf).reshape(len(ids), C)
             pick = np.argmax(score, axis=1)
             uh = cand[pick]
-        tk = time.perf_counter()
-        _, u = sess.run(xa, xha, uh)
-        k_time_steps += time.perf_counter() - tk
-        xn, xhn = target.step(xa, u, np), source.step(xha, uh, np)
+        _, xn, xhn = closed_loop_step(target, source, sess.interface, xa, xha, uh)
+        k_time_steps += sess.last_seconds  # K's inference alone
         inside = np.all((xhn >= source.states.low) & (xhn <= source.states.high), axis=1)
         exits[ids[~inside]] = t + 1
         alive[ids[~inside]] = False

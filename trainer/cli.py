@@ -6,12 +6,18 @@ Exit codes: 0 trained and exported (whatever the in-process checks said: verdict
 
 from __future__ import annotations
 
-import sys
-import time
-from pathlib import Path
+import os
 
-import click
-from rich.console import Console
+# One BLAS thread for numpy (set before it is first imported); torch's threads are --threads.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import click  # noqa: E402
+from rich.console import Console  # noqa: E402
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -38,6 +44,13 @@ from rich.console import Console
 @click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto (default): CUDA when present."
 )
+@click.option(
+    "--threads",
+    type=click.IntRange(min=1),
+    default=1,
+    show_default=True,
+    help="torch threads. The trained weights depend on it: examples/demo is the default, one thread.",
+)
 @click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
 @click.option("--quiet", "-q", is_flag=True)
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
@@ -55,6 +68,7 @@ def main(
     max_minutes,
     max_rounds,
     device,
+    threads,
     resume,
     quiet,
     debug,
@@ -86,12 +100,13 @@ def main(
         except cases.CaseError as exc:  # the CASE argument names nothing usable: a usage error
             raise SettingError(str(exc)) from None
         try:
-            import torch  # noqa: F401
+            import torch
         except ImportError:
             console.print(
                 "nsr-train: needs torch, the 'train' extra: pip install -e '.[train]' in a clone of nsr", markup=False
             )
             return ExitCode.USAGE
+        torch.set_num_threads(threads)
         return _run(console, cfg, pair, Path(out_dir), resume, quiet)
 
     from trainer.config import SettingError

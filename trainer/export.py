@@ -53,5 +53,5 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
             "K_deployment_error": rounding.k_error,
             "z_evaluation_error": rounding.z_error,
         },
-        extra_provenance={"torch": torch.__version__},
+        extra_provenance={"torch": torch.__version__, "torch_threads": torch.get_num_threads()},
     )

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cases.system import Pair
+from cases.system import Pair, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, check_c2, step_block
 from formats.network import Affine, Clamp, Network, Relu
@@ -205,9 +205,7 @@ class Trainer:
         rhoh = s.lipschitz.x * r + s.lipschitz.u * rj
         m_z = max(4 * cfg.eta, 0.05)
         zc = self.z(torch.cat([x, xh], 1))[:, 0]
-        u = self.k(torch.cat([x, xh, uh], 1))
-        y = t.step(x, u, torch)
-        yh = s.step(xh, uh, torch)
+        _, y, yh = closed_loop_step(t, s, lambda a, b, c: self.k(torch.cat([a, b, c], 1)), x, xh, uh, torch)
         lo, hi = self._t(s.states.low), self._t(s.states.high)
         exempt = ((yh + float(rhoh) + dl < lo) | (yh - float(rhoh) - dl > hi)).any(dim=1)
         err = (t.output(y, torch) - s.output(yh, torch)).abs().max(dim=1).values
