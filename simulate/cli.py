@@ -6,6 +6,7 @@ stayed in Xh: for a certified model, a soundness bug), 2 usage, 3 bad input, 4 i
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 import time
@@ -50,7 +51,7 @@ def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug
 def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_plot) -> int:
     from certifier.load import load
     from formats.errors import ExitCode, FormatError
-    from formats.manifest import write_json_atomic
+    from formats.files import write_bytes_atomic, write_json_atomic
     from simulate.run import simulate
 
     loaded = load(model, manifest)
@@ -104,11 +105,11 @@ def _run(console, model, manifest, out: Path, runs, steps, mode, seed, keep, no_
     summary = res.summary(eps)
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     summary["model_sha256"] = loaded.model_sha256
-    tmp = out / ".traces.npz.tmp.npz"
+    buf = io.BytesIO()
     np.savez_compressed(
-        tmp, y=res.y, y_hat=res.yh, error=res.err, max_error_per_step=res.max_err_per_step, exits=res.exits
+        buf, y=res.y, y_hat=res.yh, error=res.err, max_error_per_step=res.max_err_per_step, exits=res.exits
     )
-    tmp.replace(out / "traces.npz")
+    write_bytes_atomic(out / "traces.npz", buf.getvalue())
     figs = []
     if not no_plot:
         try:

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ import torch
 from cases.system import Pair, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, check_c2, step_block
+from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
 from trainer.nets import Net
@@ -316,9 +318,9 @@ class Trainer:
             "history": [dataclasses.replace(h, failures=np.zeros((0, 0))) for h in self.history],
             "best": self.best,
         }
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
+        buf = io.BytesIO()
+        torch.save(state, buf)
+        write_bytes_atomic(path, buf.getvalue())
 
     def load(self, path: Path) -> None:
         state = torch.load(path, weights_only=False, map_location=self.device)
