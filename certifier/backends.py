@@ -1,30 +1,45 @@
-"""Where C3's blocks are computed: in this process, or on a local pool of spawned worker processes.
+"""Where C3's blocks are computed: in this process, on a local pool of spawned worker processes, or
+on a Dask cluster (``--cluster ADDRESS``).
 
 ``map_blocks`` yields ``(block index, StepResult)`` as blocks complete. Results add up order-free, so
-the report does not depend on the order. The pool rebuilds the problem from the same bytes the parent
-read (model, manifest, the case file checked against its sha256). A worker that dies (killed, out of
-memory) costs only its blocks: they are rerun on a fresh pool. On Ctrl-C or SIGTERM every worker is
-stopped before the exception goes on (no orphans); workers ignore SIGINT themselves, so only the parent
-decides.
+the report does not depend on where or in which order blocks ran. Every task carries the whole payload
+(model bytes, manifest, the bounds in use, the case file's bytes and sha256, the code fingerprint), so
+any worker can run any block: a worker rebuilds the problem from those bytes, never from paths resolved
+where it runs, and refuses to compute with other nsr code (the fingerprint is checked on every worker
+before any work, and again in each task). A local worker that dies costs only its blocks: they are
+rerun on a fresh pool; Dask reschedules a lost worker's tasks itself, and a cluster that completes
+nothing for ``--cluster-timeout`` seconds is an error, never a hang. On Ctrl-C or SIGTERM every local
+worker is stopped before the exception goes on (no orphans); workers ignore SIGINT themselves.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import multiprocessing as mp
 import os
 import signal
+import socket
+import tempfile
+import time
+import uuid
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
+from certifier.checkpoint import code_fingerprint
 from certifier.checks import Problem, step_block
 from certifier.results import StepResult
 
 RETRIES = 2  # fresh pools after a worker died, before giving up
 IN_FLIGHT = 4  # blocks queued per worker at a time (bounded memory for any number of blocks)
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+class ClusterError(RuntimeError):
+    """The cluster cannot give a trustworthy result (other code on a worker, no progress, unreachable)."""
 
 
 @dataclass(frozen=True)
@@ -34,30 +49,82 @@ class Payload:
     model_bytes: bytes
     manifest_obj: dict
     manifest_name: str
-    manifest_folder: str
+    case_bytes: bytes
+    case_sha256: str
+    case_name: str  # the case file's name, for a path reference
     Lz: float
     LK: float
+    fingerprint: str
+
+    @property
+    def key(self) -> str:
+        h = hashlib.sha256(self.model_bytes)
+        h.update(json.dumps(self.manifest_obj, sort_keys=True).encode())
+        h.update(f"{self.case_sha256} {self.Lz!r} {self.LK!r} {self.fingerprint}".encode())
+        return h.hexdigest()
 
 
-_WORKER: dict = {}
+_CACHE: dict[str, Problem] = {}
+_OWN: list[str] = []  # this process's code fingerprint, computed once
 
 
-def _worker_init(payload: Payload) -> None:
+def own_fingerprint() -> str:
+    if not _OWN:
+        _OWN.append(code_fingerprint())
+    return _OWN[0]
+
+
+def _shipped_case(payload: Payload) -> Path:
+    """The case file's bytes written where this worker can import them (once per hash, atomically)."""
+    folder = Path(tempfile.gettempdir()) / "nsr-cases" / payload.case_sha256
+    path = folder / payload.case_name
+    if not (path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() == payload.case_sha256):
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{payload.case_name}.{os.getpid()}.{uuid.uuid4().hex}.tmp"
+        tmp.write_bytes(payload.case_bytes)
+        os.replace(tmp, path)  # atomic: two workers writing at once both leave a whole file
+    return path
+
+
+def problem_for(payload: Payload) -> Problem:
+    """The problem a payload describes, built once per worker (checked against this worker's code)."""
+    if own_fingerprint() != payload.fingerprint:
+        raise ClusterError(f"this worker ({socket.gethostname()}) runs other nsr code than the client")
+    if payload.key in _CACHE:
+        return _CACHE[payload.key]
     import cases
     from certifier.engine import build_problem
     from formats.manifest import parse_manifest
     from formats.model import parse_model
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     m = parse_manifest(payload.manifest_obj, payload.manifest_name)
     z, k, _dims, _meta = parse_model(payload.model_bytes)
-    pair = cases.load(m.case, m.constants or None, expect_sha256=m.source_sha256, base=Path(payload.manifest_folder))
-    _WORKER["p"] = build_problem(m, pair, z, k, payload.Lz, payload.LK)
+    ref = m.case
+    target, _, attr = ref.rpartition(":")
+    if target.endswith(".py"):  # a user's file: load the shipped bytes, not a path resolved here
+        ref = f"{_shipped_case(payload)}:{attr}"
+    pair = cases.load(ref, m.constants or None, expect_sha256=payload.case_sha256)
+    _CACHE.clear()  # one problem at a time per worker
+    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK)
+    return _CACHE[payload.key]
+
+
+def _run_block(payload: Payload, args: tuple[int, int, int]) -> StepResult:
+    start, stop, chunk = args
+    return step_block(problem_for(payload), start, stop, chunk)
+
+
+_POOL: dict = {}
+
+
+def _worker_init(payload: Payload) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    _POOL["payload"] = payload
+    problem_for(payload)
 
 
 def _worker_block(args: tuple[int, int, int]) -> StepResult:
-    start, stop, chunk = args
-    return step_block(_WORKER["p"], start, stop, chunk)
+    return _run_block(_POOL["payload"], args)
 
 
 def in_process(p: Problem, tasks: dict[int, tuple[int, int, int]]) -> Iterator[tuple[int, StepResult]]:
@@ -117,10 +184,102 @@ def local_pool(
                 os.environ[k] = v
 
 
-def map_blocks(
-    p: Problem, payload: Payload, tasks: dict[int, tuple[int, int, int]], workers: int
+# ------------------------------------------------------------------------------------------- Dask
+
+
+def _fingerprint() -> str:
+    return own_fingerprint()
+
+
+def _tune_malloc() -> bool:
+    """Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536: give glibc back its default behaviour
+    (200 times fewer page faults on nsr's blocks). A no-op where there is no glibc."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    M_TRIM_THRESHOLD = -1
+    return bool(libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024 * 1024))
+
+
+def connect(address: str, timeout: float):
+    """A Dask client for ``tcp://``/``tls://`` addresses or a scheduler file."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise ImportError("--cluster needs the dask extra: pip install -e '.[dask]' in a clone of nsr") from None
+    try:
+        if "://" in address:
+            return Client(address, timeout=timeout, set_as_default=False)
+        return Client(scheduler_file=address, timeout=timeout, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ClusterError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+
+
+def cluster_info(client, fingerprint: str) -> dict:
+    """Every worker's code checked before any work: a mismatch is an error, never a result."""
+    prints = client.run(_fingerprint)
+    other = sorted(addr for addr, fp in prints.items() if fp != fingerprint)
+    if other:
+        raise ClusterError(
+            f"{len(other)} worker(s) run other nsr code than this client (first: {other[0]}); install the same "
+            "nsr commit, numpy and Python on every node"
+        )
+    client.run(_tune_malloc)
+    return {"workers": len(prints)}
+
+
+def dask_cluster(
+    client, payload: Payload, tasks: dict[int, tuple[int, int, int]], timeout: float
 ) -> Iterator[tuple[int, StepResult]]:
-    """Each task's result, as it completes: in process for one worker, else on a local spawn pool."""
+    """Blocks as tasks carrying the payload, a bounded number in flight; polled, so that a cluster that
+    finishes nothing for ``timeout`` seconds is an error instead of a hang."""
+    queue = iter(list(tasks.items()))
+    running: dict = {}
+    in_flight = max(4, 4 * len(client.scheduler_info().get("workers", {})))
+    last = time.monotonic()
+    try:
+        while True:
+            for i, args in queue:
+                running[client.submit(_run_block, payload, args, pure=False)] = i
+                if len(running) >= in_flight:
+                    break
+            if not running:
+                return
+            done = [fut for fut in running if fut.done()]
+            if not done:
+                if time.monotonic() - last > timeout:
+                    raise ClusterError(
+                        f"no block finished for {timeout:g} s (--cluster-timeout): the cluster has no live workers or is stuck"
+                    )
+                time.sleep(0.01)
+                continue
+            last = time.monotonic()
+            for fut in done:
+                i = running.pop(fut)
+                yield i, fut.result()
+    finally:
+        for fut in running:
+            fut.cancel()
+
+
+# ------------------------------------------------------------------------------------------- choice
+
+
+def map_blocks(
+    p: Problem,
+    payload: Payload,
+    tasks: dict[int, tuple[int, int, int]],
+    workers: int,
+    client=None,
+    cluster_timeout: float = 600.0,
+) -> Iterator[tuple[int, StepResult]]:
+    """Each task's result, as it completes: on the cluster when a client is given, else in process for
+    one worker, else on a local spawn pool."""
+    if client is not None:
+        return dask_cluster(client, payload, tasks, cluster_timeout)
     if workers <= 1 or len(tasks) <= 1:
         return in_process(p, tasks)
     return local_pool(payload, tasks, workers)

@@ -125,11 +125,37 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
     default=None,
     help="Record finished C3 blocks in this file; rerunning the same command resumes from it.",
 )
+@click.option(
+    "--cluster",
+    default=None,
+    metavar="ADDRESS",
+    help="Run C3 on a Dask cluster: tcp://HOST:8786, tls://..., or a scheduler file (docs/cluster.md).",
+)
+@click.option(
+    "--cluster-timeout",
+    type=click.FloatRange(min=0, min_open=True),
+    default=DEFAULTS.cluster_timeout,
+    show_default=True,
+    help="Seconds without any finished block before the cluster run fails (exit 4).",
+)
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr.")
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 @click.version_option(package_name="nsr")
 def main(
-    model, manifest, json_path, junit_path, workers, chunk_size, max_pairs, force, all_checks, checkpoint, quiet, debug
+    model,
+    manifest,
+    json_path,
+    junit_path,
+    workers,
+    chunk_size,
+    max_pairs,
+    force,
+    all_checks,
+    checkpoint,
+    cluster,
+    cluster_timeout,
+    quiet,
+    debug,
 ):
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
     console = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -140,6 +166,8 @@ def main(
         force=force,
         fail_fast=not all_checks,
         checkpoint=checkpoint,
+        cluster=cluster,
+        cluster_timeout=cluster_timeout,
     )
     sys.exit(
         guarded(
@@ -155,6 +183,14 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
     from formats.manifest import write_json_atomic
 
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
+    if opts.cluster:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            console.print(
+                "nsr-certify: --cluster needs the dask extra: pip install -e '.[dask]' in a clone of nsr", markup=False
+            )
+            return ExitCode.USAGE
 
     for opt, path in (("--json", json_path), ("--junit", junit_path), ("--checkpoint", opts.checkpoint)):
         problem = unwritable(path) if path and path != "-" else ""

@@ -10,6 +10,7 @@ with order-free operations (``certifier.results``).
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import time
@@ -18,9 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from certifier.backends import Payload, map_blocks
+from certifier.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
 from certifier.bounds import Bounds
-from certifier.checkpoint import Checkpoint, code_fingerprint
+from certifier.checkpoint import Checkpoint
 from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, step_block
 from certifier.cover import TCover
 from certifier.crosscheck import crosscheck
@@ -50,6 +51,8 @@ class Options:
     audit_samples: int = 4000
     parallel_min_seconds: float = 3.0  # below this estimated serial time, run in-process
     checkpoint: str | None = None  # a file of finished C3 blocks, to resume an interrupted run
+    cluster: str | None = None  # a Dask scheduler (tcp://HOST:8786, tls://..., or a scheduler file)
+    cluster_timeout: float = 600.0  # seconds without any finished block before giving up
 
 
 class TooExpensive(Exception):
@@ -66,6 +69,7 @@ class Outcome:
     elapsed: float = 0.0
     rounding: dict | None = None  # the networks' float32 / float64 bounds (None: not reached)
     crosscheck: dict | None = None
+    backend: dict = field(default_factory=dict)  # where C3 ran (report meta only)
 
     @property
     def passed(self) -> bool:
@@ -153,7 +157,7 @@ def checkpoint_for(loaded: Loaded, opts: Options, blocks: int) -> Checkpoint | N
         "model_sha256": loaded.model_sha256,
         "manifest_sha256": loaded.manifest_sha256,
         "case_sha256": loaded.case_sha256,
-        "code": code_fingerprint(),
+        "code": own_fingerprint(),
         "chunk_size": opts.chunk_size,
         "blocks": blocks,
     }
@@ -169,22 +173,24 @@ def grid_step(
     done: dict[int, StepResult],
     ckpt: Checkpoint | None,
     progress: Callable[[int, int, int], None] | None,
+    backend: dict,
 ) -> StepResult:
-    """C3 over every block not in ``done``; each finished block is recorded in the checkpoint."""
+    """C3 over every block not in ``done``; each finished block is recorded in the checkpoint;
+    ``backend`` receives where the blocks ran (for the report's meta)."""
     tasks = {i: (a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i not in done}
-    payload = Payload(
-        loaded.model_bytes,
-        json.loads(loaded.manifest_text),
-        loaded.manifest_path.name,
-        str(loaded.manifest_path.resolve().parent),
-        p.Lz,
-        p.LK,
-    )
+    payload = payload_of(loaded, p)
+    client = None
+    if opts.cluster and tasks:
+        client = connect(opts.cluster, opts.cluster_timeout)
+        backend.update(backend="dask", address=opts.cluster, **cluster_info(client, payload.fingerprint))
+    else:
+        backend.update(backend="local" if workers > 1 else "in-process", workers=workers)
+    backend["code_fingerprint"] = payload.fingerprint
     results = dict(done)
     if progress:
         progress(len(results), len(blocks), sum(r.cells for r in results.values()))
     try:
-        with contextlib.closing(map_blocks(p, payload, tasks, workers)) as stream:
+        with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
             for i, res in stream:
                 results[i] = res
                 if ckpt:
@@ -197,7 +203,33 @@ def grid_step(
                 f"{len(results)} of {len(blocks)} blocks are saved in {ckpt.path}; rerun the same command to resume"
             ) from None
         raise
+    finally:
+        if client is not None:
+            client.close()
     return total(results[i] for i in range(len(blocks)))
+
+
+def payload_of(loaded: Loaded, p: Problem) -> Payload:
+    """Everything a worker anywhere needs, as bytes: the case file checked against its pinned sha256."""
+    from pathlib import Path
+
+    from formats.errors import FormatError
+
+    case = Path(loaded.case_file)
+    data = case.read_bytes()
+    if hashlib.sha256(data).hexdigest() != loaded.manifest.source_sha256:
+        raise FormatError(case.name, None, "changed since it was loaded (its sha256 is no longer the manifest's)")
+    return Payload(
+        loaded.model_bytes,
+        json.loads(loaded.manifest_text),
+        loaded.manifest_path.name,
+        data,
+        loaded.manifest.source_sha256,
+        case.name,
+        p.Lz,
+        p.LK,
+        own_fingerprint(),
+    )
 
 
 def run(
@@ -259,7 +291,7 @@ def run(
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
             return out.stopped(t0)
-        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress)
+        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend)
     finally:
         if ckpt:
             ckpt.close()

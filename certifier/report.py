@@ -133,6 +133,7 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
                     "onnxruntime": onnxruntime.__version__,
                 },
                 **meta_extra,
+                "backend": outcome.backend,
             },
             "inputs": {
                 "model": {"file": str(loaded.model_path), "sha256": loaded.model_sha256},
