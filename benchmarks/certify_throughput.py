@@ -1,9 +1,11 @@
 """Certifier throughput on this machine: (cell, input) pairs per second on the shipped certificates,
 onnxruntime on the same K forward pass and chunk, and the float32/float64 matmul peak.
 
-    python benchmarks/certify_throughput.py [--chunk-size 16384] [--repeat 3]
+    python benchmarks/certify_throughput.py [--chunk-size 16384] [--repeat 3] [--backends-only]
 
-Prints a table; every figure in the README's performance section comes from this command.
+Prints a table; every figure in the README's performance section comes from this command. The last
+table compares, in the same run, the local worker pool with a Dask LocalCluster of as many single-thread
+workers on this machine (needs the dask extra; --backends-only prints that table alone).
 """
 
 from __future__ import annotations
@@ -92,11 +94,46 @@ def bench(name: str, folder: Path, chunk: int, repeat: int) -> dict:
     return res
 
 
+def backends(folder: Path, name: str, chunk: int) -> None:
+    """Local pool vs a Dask LocalCluster, same certificate, same machine, same run."""
+    try:
+        import distributed
+    except ImportError:
+        print("(no Dask backend row: the dask extra is not installed)")
+        return
+    workers = os.cpu_count() or 1
+    loaded = load(folder / "model.onnx", folder / "manifest.json")
+    rows = []
+    t = time.perf_counter()
+    out = run(loaded, Options(workers=workers, chunk_size=chunk))
+    rows.append(("local pool", out, time.perf_counter() - t))
+    with distributed.LocalCluster(
+        n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=40
+    ) as cluster:
+        t = time.perf_counter()
+        out = run(loaded, Options(chunk_size=chunk, cluster=cluster.scheduler_address))
+        rows.append(("Dask LocalCluster", out, time.perf_counter() - t))
+    print(f"backends on one machine ({name}, {workers} workers each, chunk {chunk}):")
+    print("| backend | pairs | verdict | wall s (whole run) | end-to-end pairs/s |")
+    print("|---|---|---|---|---|")
+    for label, out, secs in rows:
+        c3 = next(c for c in out.checks if c.name == "C3")
+        verdict = "PASS" if out.passed else "FAIL"
+        print(f"| {label} | {c3.counts['pairs']:,} | {verdict} | {secs:.1f} | {c3.counts['pairs'] / secs:,.0f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--chunk-size", type=int, default=16384)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--backends-only", action="store_true")
     args = ap.parse_args()
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp())
+    if args.backends_only:
+        backends(refined(ROOT / "examples" / "demo", 2.0, tmp), "demo, steps / 2", args.chunk_size)
+        return
     p32, p64 = matmul_peak(np.float32), matmul_peak(np.float64)
     print(f"machine: {os.cpu_count()} cores; matmul peak float32 {p32:.1f} GFLOP/s, float64 {p64:.1f} GFLOP/s")
     print(f"chunk size {args.chunk_size}; best of {args.repeat}; end-to-end = the whole nsr-certify run (C0-C3,")
@@ -114,9 +151,6 @@ def main() -> None:
         "numpy K GFLOP/s / f64 peak",
     )
     rows = []
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp())
     jobs = [(name, ROOT / "examples" / name) for name in ("linear", "demo")]
     jobs += [(f"{name}, steps / 2", refined(ROOT / "examples" / name, 2.0, tmp)) for name in ("linear", "demo")]
     for name, folder in jobs:
@@ -141,6 +175,8 @@ def main() -> None:
     print("|" + "---|" * len(hdr))
     for row in rows:
         print("| " + " | ".join(row) + " |")
+    print()
+    backends(refined(ROOT / "examples" / "demo", 2.0, tmp), "demo, steps / 2", args.chunk_size)
 
 
 if __name__ == "__main__":
