@@ -21,6 +21,7 @@ from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
 from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
 from certifier.rounding import Rounding, network_rounding
+from certifier.rows import row_max, row_max_abs, row_min
 from formats.model import clamp_range
 from formats.network import Network
 
@@ -421,7 +422,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
     t, s = p.target, p.source
     dl = M.delta(p)
     zc = p.zval(X, XH)
-    cerr = np.max(np.abs(t.output(X, np) - s.output(XH, np)), axis=1)
+    cerr = row_max_abs(t.output(X, np) - s.output(XH, np))
     # A non-finite z or output at a centre fails (such a cell is never out: it is checked in full too).
     st.nonfinite += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
     zr = M.out_radius(p, r)
@@ -437,6 +438,8 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
     Lh, Lhh, Lz = t.lipschitz.h, s.lipschitz.h, p.Lz
     X_low, X_high = t.states.low, t.states.high
     S_low, S_high = s.states.low, s.states.high
+    X_mag = float(np.max(np.abs(X_low) + np.abs(X_high)))
+    S_mag = float(np.max(np.abs(S_low) + np.abs(S_high)))
     per = max(1, chunk // J)
     for a0 in range(0, len(act), per):
         rows = act[a0 : a0 + per]
@@ -448,13 +451,9 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         yh_round = M.case_rounding(yh, xh, uh)
         # Exempt only when the whole box B(yh, rho_hat) misses Xh with margin, and yh is finite (an
         # infinite or NaN source successor is a failure, never "left the domain").
-        beyond = np.max(np.maximum(S_low - yh, yh - S_high), axis=1)
-        exempt = np.all(np.isfinite(yh), axis=1) & (
-            beyond
-            > exrad
-            + yh_round
-            + M.arithmetic(beyond, exrad, np.max(np.abs(yh), axis=1), np.max(np.abs(S_low) + np.abs(S_high)))
-        )
+        beyond = row_max(np.maximum(S_low - yh, yh - S_high))
+        yh_mag = row_max_abs(yh)
+        exempt = np.isfinite(yh_mag) & (beyond > exrad + yh_round + M.arithmetic(beyond, exrad, yh_mag, S_mag))
         live = ~exempt
         st.pairs += len(ci)
         st.exempt += int(exempt.sum())
@@ -462,28 +461,16 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
             continue
         ci, uj, x, xh, k, y, yh = ci[live], uj[live], x[live], xh[live], k[live], y[live], yh[live]
         y_round, yh_round = y_round[live], yh_round[live]
-        finite_k = np.all(np.isfinite(k), axis=1)
-        finite_y, finite_yh = np.all(np.isfinite(y), axis=1), np.all(np.isfinite(yh), axis=1)
-        room = np.min(np.minimum(y - X_low, X_high - y), axis=1)
-        mb = (
-            room
-            - rho
-            - dl
-            - y_round
-            - M.arithmetic(room, rho, dl, np.max(np.abs(y), axis=1), np.max(np.abs(X_low) + np.abs(X_high)))
-        )
+        y_mag, yh_mag = row_max_abs(y), yh_mag[live]
+        finite_k = np.isfinite(row_max_abs(k))
+        finite_y, finite_yh = np.isfinite(y_mag), np.isfinite(yh_mag)
+        room = row_min(np.minimum(y - X_low, X_high - y))
+        mb = room - rho - dl - y_round - M.arithmetic(room, rho, dl, y_mag, X_mag)
         mb = np.where(finite_k & finite_y, mb, np.nan)
         hy, hyh = t.output(y, np), s.output(yh, np)
-        err = np.max(np.abs(hy - hyh), axis=1)
+        err = row_max_abs(hy - hyh)
         out_round = M.case_rounding(hy, y) + Lh * y_round + M.case_rounding(hyh, yh) + Lhh * yh_round
-        mc = (
-            p.eps
-            - dl
-            - err
-            - orad
-            - out_round
-            - M.arithmetic(p.eps, dl, err, orad, np.max(np.abs(hy), axis=1), np.max(np.abs(hyh), axis=1))
-        )
+        mc = p.eps - dl - err - orad - out_round - M.arithmetic(p.eps, dl, err, orad, row_max_abs(hy), row_max_abs(hyh))
         mc = np.where(finite_k & finite_y & finite_yh & np.isfinite(err), mc, np.nan)
         zy = p.zval(y, yh)
         md = zy - zrad - dl - Lz * np.maximum(y_round, yh_round) - M.arithmetic(zy, zrad, dl)
@@ -539,8 +526,16 @@ def _sort_margin(margin: np.ndarray) -> np.ndarray:
 
 
 def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np.ndarray:
-    keys = [uj] + [cell_idx[:, d] for d in range(cell_idx.shape[1] - 1, -1, -1)] + [margin]
-    return np.lexsort(keys)
+    """Indices sorted by (margin, cell index, input index), at least the first WORST of them exact.
+
+    Only rows whose margin is at most the WORST-th smallest can be among the first WORST (ties
+    included), so only those are sorted: the result's head is the full sort's."""
+    cand = np.arange(len(margin))
+    if len(margin) > 4 * WORST:
+        kth = np.partition(margin, WORST - 1)[WORST - 1]
+        cand = np.nonzero(margin <= kth)[0]
+    keys = [uj[cand]] + [cell_idx[cand, d] for d in range(cell_idx.shape[1] - 1, -1, -1)] + [margin[cand]]
+    return cand[np.lexsort(keys)]
 
 
 def merge_blocks(results) -> StepResult:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from certifier.rows import row_max_abs
 from formats.manifest import DELTA_FLOOR  # noqa: F401 - the floor lives with the manifest's validation
 
 EPS = float(np.finfo(np.float64).eps)  # 2**-52, one ulp of 1.0
@@ -92,16 +93,10 @@ def delta(p) -> float:
 # ----------------------------------------------------------------------------- rounding allowances
 
 
-def _rowmax(v: np.ndarray) -> np.ndarray:
-    v = np.abs(np.asarray(v, dtype=np.float64))
-    return v.reshape(v.shape[0], -1).max(axis=1) if v.ndim > 1 else v
-
-
 def case_rounding(*arrays: np.ndarray) -> np.ndarray:
     """Per row: CASE_ULPS ulps of the largest magnitude among a case function's inputs and outputs (an
     allowance for the float64 evaluation of f or h, per coordinate of its result)."""
-    m = np.maximum.reduce([_rowmax(a) for a in arrays])
-    return CASE_ULPS * EPS * m
+    return CASE_ULPS * EPS * row_max_abs(*arrays)
 
 
 def arithmetic(*terms) -> np.ndarray | float:

@@ -1,0 +1,35 @@
+"""Row-wise reductions over arrays with few columns (states, outputs: 1-10 coordinates).
+
+NumPy's reduce along a short last axis is several times slower than a loop of elementwise maxima over
+the columns; C3 does it a dozen times per (cell, input) pair. NaN propagates as in ``np.max``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def row_max(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 1:
+        return a.copy()
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        np.maximum(out, a[:, j], out=out)
+    return out
+
+
+def row_min(a: np.ndarray) -> np.ndarray:
+    return -row_max(-np.asarray(a, dtype=np.float64))
+
+
+def row_max_abs(*arrays: np.ndarray) -> np.ndarray:
+    """max over all columns of all arrays of |value|, per row (NaN if any is NaN)."""
+    out = None
+    for a in arrays:
+        a = np.asarray(a, dtype=np.float64)
+        cols = a.reshape(len(a), -1)
+        for j in range(cols.shape[1]):
+            v = np.abs(cols[:, j])
+            out = v if out is None else np.maximum(out, v, out=out)
+    return out
