@@ -321,10 +321,27 @@ def read_manifest(path: str | Path) -> Manifest:
     except UnicodeDecodeError:
         raise FormatError(path.name, None, "is not UTF-8 text") from None
     try:
-        obj = json.loads(text)
+        obj = json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:
         raise FormatError(path.name, None, f"is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except _DuplicateKey as exc:
+        raise FormatError(
+            path.name, None, f"names the key {exc.args[0]!r} twice in one object (which one counts is ambiguous)"
+        ) from None
     return parse_manifest(obj, path.name)
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list) -> dict:
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
 
 
 def write_manifest(path: str | Path, manifest: Manifest) -> None:

@@ -158,3 +158,12 @@ def test_nsr_audit_on_raising_dynamics_is_exit_4_with_one_line(tmp_path):
     res = CliRunner().invoke(audit, [f"{case}:make", "--samples", "100"])
     lines = [ln for ln in res.output.splitlines() if ln.strip()]
     assert res.exit_code == 4 and len(lines) == 1 and "RuntimeError: boom" in lines[0]
+
+
+def test_a_key_given_twice_is_refused(tmp_path):
+    """JSON readers disagree on which of two equal keys counts: nsr refuses the file."""
+    model, manifest = build_linear(tmp_path)
+    text = manifest.read_text()
+    manifest.write_text(text.replace('"epsilon": 0.1,', '"epsilon": 0.1,\n  "epsilon": 0.3,', 1))
+    res = CliRunner().invoke(main, [str(model), str(manifest)])
+    assert res.exit_code == 3 and "names the key 'epsilon' twice" in res.output
