@@ -282,6 +282,9 @@ def _shape_problem(sys: System, count: int = 16) -> str:
         y, h = np.asarray(sys.step(x, u, np)), np.asarray(sys.output(x, np))
     except Exception as exc:  # noqa: BLE001 - the case's code failing is a finding about the case
         return f"the dynamics or output map raise {type(exc).__name__}: {exc}"
+    for what, v in (("step", y), ("the output map", h)):
+        if v.dtype != np.float64:
+            return f"{what} computes in {v.dtype}, not float64 (nsr's rounding allowances assume float64)"
     if y.shape != (count, sys.n):
         return f"step gives shape {y.shape[1:]} per batch of {count}, the state has {sys.n} coordinates"
     if h.shape != (count, sys.l):

@@ -336,3 +336,17 @@ def test_an_output_of_the_wrong_shape_fails_c1(tmp_path):
     out = run(load(model, manifest), Options(workers=1))
     c1 = next(c for c in out.checks if c.name == "C1")
     assert c1.passed is False and any("output_dim is 1" in r for r in c1.reasons)
+
+
+def test_dynamics_in_float32_fail_c1(tmp_path):
+    """A case computing in float32 rounds 1e9 times coarser than the allowances assume."""
+    src = (
+        "import dataclasses\nimport cases\nfrom cases import linear\n\n"
+        "def step(x, u, xp):\n    return linear.source_step(x, u, xp).astype('float32')\n\n"
+        "def make():\n    p = cases.load('linear')\n"
+        "    return dataclasses.replace(p, source=dataclasses.replace(p.source, step_fn=step))\n"
+    )
+    model, manifest, _ = cert_for_case_file(tmp_path, src)
+    out = run(load(model, manifest), Options(workers=1))
+    c1 = next(c for c in out.checks if c.name == "C1")
+    assert c1.passed is False and any("computes in float32" in r for r in c1.reasons)
