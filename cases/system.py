@@ -156,12 +156,23 @@ class System:
         return self.output_dim
 
     def step(self, x: Any, u: Any, xp: ArrayModule = np) -> Any:
-        """Successor states ``f(x, u)``: ``(N, n), (N, m) -> (N, n)``."""
+        """Successor states ``f(x, u)``: ``(N, n), (N, m) -> (N, n)``. Under numpy the case sees read-only
+        views: dynamics that wrote into their inputs would move the certifier's cell centres."""
+        if xp is np:
+            return self.step_fn(_read_only(x), _read_only(u), xp)
         return self.step_fn(x, u, xp)
 
     def output(self, x: Any, xp: ArrayModule = np) -> Any:
-        """Outputs ``h(x)``: ``(N, n) -> (N, l)``."""
+        """Outputs ``h(x)``: ``(N, n) -> (N, l)`` (read-only inputs under numpy, as for ``step``)."""
+        if xp is np:
+            return self.output_fn(_read_only(x), xp)
         return self.output_fn(x, xp)
+
+
+def _read_only(a: Any) -> np.ndarray:
+    v = np.asarray(a).view()
+    v.flags.writeable = False
+    return v
 
 
 def closed_loop_step(target: System, source: System, interface, x: Any, xh: Any, uh: Any, xp: ArrayModule = np):

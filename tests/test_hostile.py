@@ -350,3 +350,18 @@ def test_dynamics_in_float32_fail_c1(tmp_path):
     out = run(load(model, manifest), Options(workers=1))
     c1 = next(c for c in out.checks if c.name == "C1")
     assert c1.passed is False and any("computes in float32" in r for r in c1.reasons)
+
+
+def test_a_case_cannot_move_the_cell_centres(tmp_path):
+    """An output map that writes into its argument would shift the cover's centres after the keep
+    filter (and the witnesses after C1 checked them): the case sees read-only arrays and fails."""
+    src = (
+        "import dataclasses\nimport cases\n\n"
+        "def out(x, xp):\n    x[:, 0] += 0.0\n    return x[:, :1]\n\n"
+        "def make():\n    p = cases.load('linear')\n"
+        "    return dataclasses.replace(p, target=dataclasses.replace(p.target, output_fn=out))\n"
+    )
+    model, manifest, _ = cert_for_case_file(tmp_path, src)
+    out = run(load(model, manifest), Options(workers=1))
+    c1 = next(c for c in out.checks if c.name == "C1")
+    assert c1.passed is False and any("read-only" in r for r in c1.reasons)
