@@ -5,12 +5,18 @@ manifest and the case file, the code fingerprint, the chunk size and the block c
 per finished block, written and flushed as each block completes. A line cut short by a crash is not
 valid JSON and is ignored on reading, so every block read back is one that was written whole. A file
 whose header is for other inputs is refused, never mixed in. Resumed results are the same numbers (JSON
-round-trips floats exactly), so the report is identical to an uninterrupted run's, apart from meta.
+round-trips floats exactly), so the report is identical to an uninterrupted run's, apart from meta
+(which says how many blocks were read back).
+
+A resumed PASS relies on those lines, so each carries an HMAC-SHA256 under a key that only this user
+on this machine can read (``~/.cache/nsr/checkpoint.key``, created on first use, mode 0600): a line
+written or edited by anyone else does not verify and its block is computed again.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import os
 import platform
@@ -38,12 +44,36 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
+def _secret() -> bytes:
+    """This user's checkpoint key (32 random bytes), created on first use and readable only by them."""
+    folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "nsr"
+    path = folder / "checkpoint.key"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".checkpoint.key.{os.getpid()}.tmp"
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(os.urandom(32))
+        try:
+            os.link(tmp, path)  # never replaces a key another process created meanwhile
+        except FileExistsError:
+            pass
+        tmp.unlink()
+    return path.read_bytes()
+
+
 class Checkpoint:
     def __init__(self, path: str | Path, key: dict) -> None:
         self.path = Path(path)
         self.key = key
         self.done: dict[int, StepResult] = {}
+        self.rejected = 0  # lines whose HMAC did not verify (computed again)
         self._fh = None
+        self._secret = _secret()
+
+    def _mac(self, block: int, result: dict) -> str:
+        body = json.dumps({"key": self.key, "block": block, "result": result}, sort_keys=True)
+        return hmac.new(self._secret, body.encode(), hashlib.sha256).hexdigest()
 
     def open(self) -> dict[int, StepResult]:
         """Read what an earlier run finished (refusing another run's file); then append to it."""
@@ -66,7 +96,11 @@ class Checkpoint:
             for line in lines[1:]:
                 try:
                     entry = json.loads(line)
-                    self.done[int(entry["block"])] = StepResult.from_json(entry["result"])
+                    block = int(entry["block"])
+                    if not hmac.compare_digest(str(entry["mac"]), self._mac(block, entry["result"])):
+                        self.rejected += 1
+                        continue
+                    self.done[block] = StepResult.from_json(entry["result"])
                 except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                     continue  # a line cut short by a crash: that block is simply computed again
             self._fh = self.path.open("a", encoding="utf-8")
@@ -80,7 +114,8 @@ class Checkpoint:
         return dict(self.done)
 
     def record(self, block: int, result: StepResult) -> None:
-        self._fh.write(json.dumps({"block": block, "result": result.to_json()}) + "\n")
+        res = json.loads(json.dumps(result.to_json()))  # the MAC is over what a reader will see
+        self._fh.write(json.dumps({"block": block, "result": res, "mac": self._mac(block, res)}) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())
 

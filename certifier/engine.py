@@ -274,6 +274,10 @@ def run(
     blocks = p.tcover.blocks(opts.chunk_size)
     ckpt = checkpoint_for(loaded, opts, len(blocks))
     done = ckpt.open() if ckpt else {}
+    if ckpt:
+        out.backend.update(checkpoint=str(ckpt.path), resumed_blocks=len(done), rejected_lines=ckpt.rejected)
+        if ckpt.rejected:
+            say(f"checkpoint: {ckpt.rejected} line(s) of {ckpt.path} did not verify; their blocks are computed again")
     try:
         if 0 not in done:  # calibrate on the first block (it counts: nothing is computed twice)
             tc = time.perf_counter()

@@ -167,3 +167,38 @@ def test_a_key_given_twice_is_refused(tmp_path):
     manifest.write_text(text.replace('"epsilon": 0.1,', '"epsilon": 0.1,\n  "epsilon": 0.3,', 1))
     res = CliRunner().invoke(main, [str(model), str(manifest)])
     assert res.exit_code == 3 and "names the key 'epsilon' twice" in res.output
+
+
+def test_a_forged_checkpoint_line_is_not_believed(tmp_path):
+    """A resumed PASS relies on the checkpoint's lines: one edited to clear its failures does not
+    verify (HMAC under this user's key), so its block is computed again and the verdict stays FAIL."""
+    model, manifest = build_linear(tmp_path, grid=dict(state_step=0.03, input_step=0.02))
+    ckpt, report = tmp_path / "run.ckpt", tmp_path / "r.json"
+    args = [
+        str(model),
+        str(manifest),
+        "--workers",
+        "1",
+        "--all-checks",
+        "--checkpoint",
+        str(ckpt),
+        "--json",
+        str(report),
+    ]
+    assert CliRunner().invoke(main, args).exit_code == 1
+    first = without_meta(report)
+    lines = ckpt.read_text().splitlines()
+    forged, changed = [], 0
+    for line in lines[1:]:
+        entry = json.loads(line)
+        before = json.dumps(entry, sort_keys=True)
+        for name in ("b_domain", "c_output", "d_relation"):
+            entry["result"][name].update(failed=0, violated=0, worst={})
+        changed += json.dumps(entry, sort_keys=True) != before
+        forged.append(json.dumps(entry))
+    ckpt.write_text("\n".join([lines[0], *forged]) + "\n")
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 1 and "did not verify" in res.output
+    assert without_meta(report) == first
+    meta = json.loads(report.read_text())["meta"]["backend"]
+    assert changed and meta["rejected_lines"] == changed and meta["resumed_blocks"] == len(forged) - changed
