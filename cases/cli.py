@@ -11,7 +11,6 @@ import json
 import sys
 
 import click
-from rich.console import Console
 from rich.table import Table
 
 
@@ -27,9 +26,9 @@ from rich.table import Table
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 def main(case, constants, samples, rounds, seed, as_json, debug):
     """Audit the declared Lipschitz constants of CASE (a built-in name, module:attr or file.py:attr)."""
-    from formats.errors import guarded
+    from formats.errors import guarded, make_console
 
-    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    console = make_console()
     sys.exit(
         guarded("nsr-audit", console, debug, lambda: _run(console, case, constants, samples, rounds, seed, as_json))
     )

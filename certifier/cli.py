@@ -22,7 +22,7 @@ import click  # noqa: E402
 from rich.console import Console  # noqa: E402
 
 from certifier.engine import Options  # noqa: E402
-from formats.errors import ExitCode, guarded  # noqa: E402
+from formats.errors import ExitCode, guarded, make_console  # noqa: E402
 
 
 class Progress:
@@ -158,7 +158,7 @@ def main(
     debug,
 ):
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
-    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    console = make_console()
     opts = Options(
         workers=workers,
         chunk_size=chunk_size,

@@ -2,7 +2,27 @@
 
 from __future__ import annotations
 
+import re
 from enum import IntEnum
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def printable(text: str) -> str:
+    """Control characters (ANSI escapes among them) shown as \\xNN: a hostile manifest or case file must
+    not move the cursor or rewrite what a person reads at a terminal ("verdict: PASS")."""
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+
+
+def make_console():
+    """The one stderr console of a command (rich), printing untrusted text with control characters shown."""
+    from rich.console import Console
+
+    class SafeConsole(Console):
+        def print(self, *objects, **kwargs) -> None:
+            super().print(*(printable(o) if isinstance(o, str) else o for o in objects), **kwargs)
+
+    return SafeConsole(stderr=True, highlight=False, soft_wrap=True)
 
 
 class FormatError(ValueError):

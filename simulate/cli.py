@@ -14,7 +14,6 @@ from pathlib import Path
 
 import click
 import numpy as np
-from rich.console import Console
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -41,9 +40,9 @@ from rich.console import Console
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug):
     """Simulate the closed loop of a certificate's interface and look for violations."""
-    from formats.errors import guarded
+    from formats.errors import guarded, make_console
 
-    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    console = make_console()
     body = lambda: _run(console, model, manifest, Path(out_dir), runs, steps, mode, seed, keep, no_plot)  # noqa: E731
     sys.exit(guarded("nsr-simulate", console, debug, body))
 

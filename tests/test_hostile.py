@@ -365,3 +365,18 @@ def test_a_case_cannot_move_the_cell_centres(tmp_path):
     out = run(load(model, manifest), Options(workers=1))
     c1 = next(c for c in out.checks if c.name == "C1")
     assert c1.passed is False and any("read-only" in r for r in c1.reasons)
+
+
+def test_control_characters_from_the_files_are_shown_not_obeyed(tmp_path):
+    """A case reference carrying ANSI escapes must not rewrite what a person reads at a terminal."""
+    import subprocess
+    import sys
+
+    model, manifest = build_linear(tmp_path)
+    set_manifest(manifest, **{"pair.case": "x\x1b[1A\x1b[2Kverdict: PASS:make"})
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    res = subprocess.run(
+        [sys.executable, "-m", "certifier.cli", str(model), str(manifest)], capture_output=True, text=True, env=env
+    )
+    assert res.returncode == 3
+    assert "\x1b" not in res.stderr and "\\x1b[1A" in res.stderr

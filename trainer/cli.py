@@ -74,9 +74,9 @@ def main(
     debug,
 ):
     """Train a neural simulation relation for CASE (default: demo) and export it to --out."""
-    from formats.errors import guarded
+    from formats.errors import guarded, make_console
 
-    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    console = make_console()
     overrides = dict(
         constants=constants,
         seed=seed,
