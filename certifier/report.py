@@ -10,6 +10,7 @@ from pathlib import Path
 
 from certifier.engine import Outcome
 from certifier.load import Loaded
+from formats.errors import printable
 from formats.files import write_bytes_atomic
 from formats.versions import REPORT_FORMAT, REPORT_VERSION
 
@@ -188,14 +189,14 @@ def write_junit(path: str | Path, report: dict) -> None:
     for c in checks:
         case = ET.SubElement(suite, "testcase", classname="nsr.certificate", name=f"{c['name']} {c['title']}")
         if c["status"] == "fail":
-            fail = ET.SubElement(case, "failure", message="; ".join(c["reasons"])[:2000])
-            fail.text = "\n".join(c["reasons"])
+            fail = ET.SubElement(case, "failure", message=printable("; ".join(c["reasons"])[:2000]))
+            fail.text = printable("\n".join(c["reasons"]))
         elif c["status"] == "not run":
             ET.SubElement(case, "skipped", message="not run: an earlier check failed")
     if report.get("warnings"):
         props = ET.SubElement(suite, "properties")
         for w in report["warnings"]:
-            ET.SubElement(props, "property", name="warning", value=w)
+            ET.SubElement(props, "property", name="warning", value=printable(w))
         ET.SubElement(suite, "system-out").text = "\n".join(f"warning: PASS, but {w}" for w in report["warnings"])
     root = ET.Element("testsuites")
     root.append(suite)
