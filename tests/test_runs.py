@@ -202,3 +202,29 @@ def test_a_forged_checkpoint_line_is_not_believed(tmp_path):
     assert without_meta(report) == first
     meta = json.loads(report.read_text())["meta"]["backend"]
     assert changed and meta["rejected_lines"] == changed and meta["resumed_blocks"] == len(forged) - changed
+
+
+@pytest.mark.parametrize("module", ["certifier.cli", "trainer.cli"])
+def test_blas_defaults_to_one_thread(module):
+    """Busy 2-core machines oversubscribe with BLAS's default threads; the commands default to one
+    (a user's own setting is kept)."""
+    code = f"import os, {module}; print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['OMP_NUM_THREADS'])"
+    env = {k: v for k, v in ENV.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert out.stdout.split() == ["1", "1"], out.stderr
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert out.stdout.split()[0] == "2"
+
+
+def test_the_declared_python_is_the_one_the_code_needs():
+    """pyproject says 3.10+, the README too, and the trainer's TOML parser has its 3.10 fallback."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert meta["requires-python"] == ">=3.10"
+    assert any(d.startswith("tomli") and "python_version < '3.11'" in d for d in meta["optional-dependencies"]["train"])
+    assert "Python 3.10+" in (ROOT / "README.md").read_text()
+    assert "import tomli as tomllib" in (ROOT / "trainer" / "config.py").read_text()
