@@ -65,6 +65,14 @@ def cert_for_case_file(tmp_path: Path, source: str, **kw) -> tuple[Path, Path, P
     return model, manifest, case
 
 
+def c1_failures(tmp_path: Path, source: str) -> list[str]:
+    """C1's reasons for a certificate of the linear networks on the pair ``source`` defines (C1 must fail)."""
+    model, manifest, _ = cert_for_case_file(tmp_path, source)
+    c1 = next(c for c in run(load(model, manifest), Options(workers=1)).checks if c.name == "C1")
+    assert c1.passed is False
+    return c1.reasons
+
+
 LINEAR_CASE = "import cases\n\ndef make():\n    return cases.load('linear')\n"
 
 # ------------------------------------------------------------------------------ exit 0 only with a verdict
@@ -332,10 +340,7 @@ def test_an_output_of_the_wrong_shape_fails_c1(tmp_path):
         "def make():\n    p = cases.load('linear')\n"
         "    return dataclasses.replace(p, target=dataclasses.replace(p.target, output_fn=out))\n"
     )
-    model, manifest, _ = cert_for_case_file(tmp_path, src)
-    out = run(load(model, manifest), Options(workers=1))
-    c1 = next(c for c in out.checks if c.name == "C1")
-    assert c1.passed is False and any("output_dim is 1" in r for r in c1.reasons)
+    assert any("output_dim is 1" in r for r in c1_failures(tmp_path, src))
 
 
 def test_dynamics_in_float32_fail_c1(tmp_path):
@@ -346,10 +351,7 @@ def test_dynamics_in_float32_fail_c1(tmp_path):
         "def make():\n    p = cases.load('linear')\n"
         "    return dataclasses.replace(p, source=dataclasses.replace(p.source, step_fn=step))\n"
     )
-    model, manifest, _ = cert_for_case_file(tmp_path, src)
-    out = run(load(model, manifest), Options(workers=1))
-    c1 = next(c for c in out.checks if c.name == "C1")
-    assert c1.passed is False and any("computes in float32" in r for r in c1.reasons)
+    assert any("computes in float32" in r for r in c1_failures(tmp_path, src))
 
 
 def test_a_case_cannot_move_the_cell_centres(tmp_path):
@@ -361,10 +363,7 @@ def test_a_case_cannot_move_the_cell_centres(tmp_path):
         "def make():\n    p = cases.load('linear')\n"
         "    return dataclasses.replace(p, target=dataclasses.replace(p.target, output_fn=out))\n"
     )
-    model, manifest, _ = cert_for_case_file(tmp_path, src)
-    out = run(load(model, manifest), Options(workers=1))
-    c1 = next(c for c in out.checks if c.name == "C1")
-    assert c1.passed is False and any("read-only" in r for r in c1.reasons)
+    assert any("read-only" in r for r in c1_failures(tmp_path, src))
 
 
 def test_control_characters_from_the_files_are_shown_not_obeyed(tmp_path):
