@@ -69,7 +69,7 @@ def bench(name: str, folder: Path, chunk: int, repeat: int) -> dict:
         res["verdict"] = "PASS" if out.passed else "FAIL"
     # The K forward pass alone, nsr's NumPy (float64) vs onnxruntime (float32), same rows per call.
     zb, kb = lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
-    p = build_problem(loaded.manifest, loaded.pair, loaded.z, loaded.k, zb.used, kb.used)
+    p = build_problem(loaded.manifest, loaded.pair, loaded.z, loaded.k, zb.used, kb.used, False)
     _, x, xh = p.tcover.cells(*p.tcover.blocks(chunk)[0])
     reps = int(np.ceil(chunk / max(len(x), 1)))
     x, xh = np.tile(x, (reps, 1))[:chunk], np.tile(xh, (reps, 1))[:chunk]

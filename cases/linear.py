@@ -107,6 +107,7 @@ def reference_networks(
     slab: float | None = None,
     k_offset: float = 20.0,
     z_offset: float | None = None,
+    k_spike: tuple[int, float, float, float] | None = None,
 ):
     """The hand-written relation and interface as exact ReLU networks (``formats.network.Network``).
 
@@ -116,7 +117,9 @@ def reference_networks(
     (``clamp_to``), a relation that ignores q,
     ``slab=q0``: the relation z = 0.005 - |q - q0|, a slab thinner than a grid cell, and large offsets
     that make the networks lose precision: ``k_offset`` (the M above; float32 loses about M 2**-24) and
-    ``z_offset`` (z = 0.7 - relu(relu(q + M) - M) - relu(relu(-q + M) - M); float64 loses about M 2**-53).
+    ``z_offset`` (z = 0.7 - relu(relu(q + M) - M) - relu(relu(-q + M) - M); float64 loses about M 2**-53),
+    ``k_spike=(i, b, w, a)``: K plus a tent of height a and half-width w centred at input coordinate i = b
+    (zero outside |v_i - b| < w: a certificate false only in a thin slab, e.g. between two cells).
     """
     import numpy as np
 
@@ -149,8 +152,16 @@ def reference_networks(
         )
     G = k_gain * np.array([[-4.5, -2.5, 4.75, 0.5]])
     M = k_offset
+    W1, b1, W2 = G, np.array([M + k_bias]), np.array([[1.0]])
+    if k_spike is not None:  # tent(v) = (relu(v - b + w) - 2 relu(v - b) + relu(v - b - w)) / w
+        i, b, w, a = k_spike
+        e = np.zeros((3, 4))
+        e[:, i] = 1.0
+        W1 = np.vstack([G, e])
+        b1 = np.r_[M + k_bias, -b + w, -b, -b - w]
+        W2 = np.array([[1.0, a / w, -2 * a / w, a / w]])
     k = mlp(
-        [(G, np.array([M + k_bias])), (np.array([[1.0]]), np.array([-M]))],
+        [(W1, b1), (W2, np.array([-M]))],
         ("x", "x_hat", "u_hat"),
         clamp=(np.array([-clamp_to]), np.array([clamp_to])) if clamp else None,
     )

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from certifier.checkpoint import code_fingerprint
-from certifier.checks import Problem, step_block
+from certifier.checks import Problem, c3_block
 from certifier.results import StepResult
 
 RETRIES = 2  # fresh pools after a worker died, before giving up
@@ -55,12 +55,14 @@ class Payload:
     Lz: float
     LK: float
     fingerprint: str
+    refine: bool = True
+    linear: bool = True
 
     @property
     def key(self) -> str:
         h = hashlib.sha256(self.model_bytes)
         h.update(json.dumps(self.manifest_obj, sort_keys=True).encode())
-        h.update(f"{self.case_sha256} {self.Lz!r} {self.LK!r} {self.fingerprint}".encode())
+        h.update(f"{self.case_sha256} {self.Lz!r} {self.LK!r} {self.fingerprint} {self.refine} {self.linear}".encode())
         return h.hexdigest()
 
 
@@ -105,13 +107,13 @@ def problem_for(payload: Payload) -> Problem:
         ref = f"{_shipped_case(payload)}:{attr}"
     pair = cases.load(ref, m.constants or None, expect_sha256=payload.case_sha256)
     _CACHE.clear()  # one problem at a time per worker
-    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK)
+    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.linear)
     return _CACHE[payload.key]
 
 
 def _run_block(payload: Payload, args: tuple[int, int, int]) -> StepResult:
     start, stop, chunk = args
-    return step_block(problem_for(payload), start, stop, chunk)
+    return c3_block(problem_for(payload), start, stop, chunk)
 
 
 _POOL: dict = {}
@@ -129,7 +131,7 @@ def _worker_block(args: tuple[int, int, int]) -> StepResult:
 
 def in_process(p: Problem, tasks: dict[int, tuple[int, int, int]]) -> Iterator[tuple[int, StepResult]]:
     for i, (start, stop, chunk) in tasks.items():
-        yield i, step_block(p, start, stop, chunk)
+        yield i, c3_block(p, start, stop, chunk)
 
 
 def _stop(ex: ProcessPoolExecutor) -> None:

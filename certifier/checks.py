@@ -19,7 +19,8 @@ from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
 from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
-from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
+from certifier.refine import Refinement, refine_block
+from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, rank_margin, total
 from certifier.rounding import Rounding, network_rounding
 from certifier.rows import row_max, row_max_abs, row_min
 from formats.model import clamp_range
@@ -73,6 +74,7 @@ class Problem:
     r0: float
     witnesses: np.ndarray
     rounding: Rounding
+    refine: Refinement | None = None  # adaptive cells (None: the uniform grid, as in spec v1.1)
 
     @property
     def z_error(self) -> float:
@@ -97,21 +99,40 @@ class Problem:
         initial_step: float,
         witness_step: float | None,
         witness_points=None,
+        min_state_step: float | None = None,
+        min_input_step: float | None = None,
     ) -> Problem:
         """The covers of the spec for these systems and steps (used by the certifier and the trainer),
-        and the networks' rounding bounds on the boxes the checks use (FormatError when out of range)."""
+        and the networks' rounding bounds on the boxes the checks use (FormatError when out of range).
+        With a minimum step, C3 refines the root cells adaptively (weights 1 until measured)."""
         from formats.manifest import Grid
 
-        grid = Grid(state_step, input_step, initial_step, witness_step, witness_points)
+        grid = Grid(state_step, input_step, initial_step, witness_step, witness_points, min_state_step, min_input_step)
         grids = Grids.over(target.states, source.states, source.inputs, source.initial, target.initial, grid)
-        return Problem.on(target, source, z, k, Lz, LK, eps, delta, grids, state_step)
+        adaptive = min_state_step is not None or min_input_step is not None
+        return Problem.on(target, source, z, k, Lz, LK, eps, delta, grids, state_step, grid if adaptive else None)
 
     @staticmethod
     def on(
-        target, source, z, k, Lz: float, LK: float, eps: float, delta: float, grids: Grids, state_step: float
+        target,
+        source,
+        z,
+        k,
+        Lz: float,
+        LK: float,
+        eps: float,
+        delta: float,
+        grids: Grids,
+        state_step: float,
+        refine_grid=None,
+        linear: bool = True,
     ) -> Problem:
-        """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds."""
+        """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds.
+        With ``refine_grid`` (a manifest ``Grid``), C3 refines the root cells adaptively."""
         tcover = TCover(target, source, state_step, eps)
+        refine = None
+        if refine_grid is not None:
+            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, linear)
         return Problem(
             target=target,
             source=source,
@@ -129,6 +150,7 @@ class Problem:
             r0=grids.r0,
             witnesses=grids.witnesses(),
             rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, grids.rho, delta)),
+            refine=refine,
         )
 
     def with_networks(self, z: Network, k: Network, Lz: float, LK: float) -> Problem:
@@ -157,12 +179,19 @@ def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
 # --------------------------------------------------------------------------------------------- C0
 
 
-def check_c0(loaded: Loaded) -> tuple[CheckResult, Bounds, Bounds]:
-    """Recompute L_z and L_K; check the output slack of the smallest cells."""
+def check_c0(loaded: Loaded, refine: bool = False) -> tuple[CheckResult, Bounds, Bounds]:
+    """Recompute L_z and L_K; check the output slack of the smallest cells (with refinement: the finest
+    leaves the manifest allows, per subsystem)."""
     m = loaded.manifest
     zb, kb = lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
     r, rho = loaded.grids.r, loaded.grids.rho
-    slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, r, rho)
+    rx = rxh = r
+    if refine:
+        n, nh = m.target.states.dim, m.source.states.dim
+        fine = Refinement.of(loaded.grids.state, loaded.grids.inputs, n, nh, m.grid).finest_half_widths()
+        rx, rxh, rho = float(fine[:n].max()), float(fine[n : n + nh].max()), float(fine[n + nh :].max())
+        r = max(rx, rxh)
+    slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, rx, rho, rxh)
     res = CheckResult("C0", "static: network bounds and output slack", True)
     res.details = {
         "L_z": zb.to_json(),
@@ -459,6 +488,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         exempt = np.isfinite(yh_mag) & (beyond > exrad + yh_round + M.arithmetic(beyond, exrad, yh_mag, S_mag))
         live = ~exempt
         st.pairs += len(ci)
+        st.evaluations += len(ci)
         st.exempt += int(exempt.sum())
         if not live.any():
             continue
@@ -497,7 +527,7 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
             tally = st.tally(name)
             tally.failed += int(failed.sum())
             tally.violated += int(violated.sum())
-            key = _sort_margin(margin)
+            key = rank_margin(margin)
             tally.min_margin = min(tally.min_margin, float(np.min(key)))
             for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
                 sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
@@ -523,11 +553,6 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
     return st
 
 
-def _sort_margin(margin: np.ndarray) -> np.ndarray:
-    """Margins as they are ranked: NaN (a non-finite evaluation) counts as the worst, -inf."""
-    return np.where(np.isnan(margin), -np.inf, margin)
-
-
 def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np.ndarray:
     """Indices sorted by (margin, cell index, input index), at least the first WORST of them exact.
 
@@ -541,14 +566,32 @@ def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np
     return cand[np.lexsort(keys)]
 
 
+def c3_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) -> StepResult:
+    """C3 on the T-cover cells of base indices [start, stop): refined when the problem says so."""
+    if p.refine is not None:
+        return refine_block(p, start, stop, chunk, collect)
+    return step_block(p, start, stop, chunk, collect)
+
+
 def merge_blocks(results) -> StepResult:
     """All blocks' results added up (order-free)."""
     return total(results)
 
 
-def c3_result(merged: StepResult) -> CheckResult:
+def c3_result(merged: StepResult, refine: Refinement | None = None) -> CheckResult:
     res = CheckResult("C3", "step: every related pair and every source input keeps the relation", True)
     res.counts = merged.counts()
+    if refine is not None:
+        tree = merged.tree.to_json() if merged.tree is not None else {}
+        levels = np.asarray(merged.tree.max_levels if merged.tree and merged.tree.max_levels else [0] * refine.dims)
+        res.details["refinement"] = {
+            "root_steps": refine.steps.tolist(),
+            "max_levels": refine.max_level.tolist(),
+            "split_weights": refine.weights.tolist(),
+            "finest_half_widths": refine.finest_half_widths().tolist(),
+            "smallest_leaf_half_widths": refine.half_widths(levels[None, :])[0].tolist(),
+            **tree,
+        }
     res.margins = {
         name: (None if not np.isfinite(v) else v) for name, v in ((n, merged.tally(n).min_margin) for n in SUBCHECKS)
     }
@@ -585,6 +628,7 @@ __all__ = [
     "CheckResult",
     "Problem",
     "best_witnesses",
+    "c3_block",
     "c3_result",
     "check_c0",
     "check_c1",

@@ -138,6 +138,20 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
     show_default=True,
     help="Seconds without any finished block before the cluster run fails (exit 4).",
 )
+@click.option(
+    "--refine",
+    type=click.Choice(["on", "off"]),
+    default="on" if DEFAULTS.refine else "off",
+    show_default=True,
+    help="on: adaptive cells from the manifest's grid (split down to grid.min_*); off: its uniform grid only.",
+)
+@click.option(
+    "--bounds",
+    type=click.Choice(["interval", "linear"]),
+    default=DEFAULTS.bounds,
+    show_default=True,
+    help="With --refine on: interval bounds of the networks, or intervals then a linear relaxation where they fail.",
+)
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr.")
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 @click.version_option(package_name="nsr")
@@ -154,6 +168,8 @@ def main(
     checkpoint,
     cluster,
     cluster_timeout,
+    refine,
+    bounds,
     quiet,
     debug,
 ):
@@ -168,6 +184,8 @@ def main(
         checkpoint=checkpoint,
         cluster=cluster,
         cluster_timeout=cluster_timeout,
+        refine=refine == "on",
+        bounds=bounds,
     )
     sys.exit(
         guarded(
@@ -209,7 +227,11 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
     except TooExpensive as exc:
         console.print(f"nsr-certify: refused: {exc}", markup=False)
         return ExitCode.USAGE
-    report = build_report(loaded, outcome, {"workers": opts.workers, "chunk_size": opts.chunk_size})
+    report = build_report(
+        loaded,
+        outcome,
+        {"workers": opts.workers, "chunk_size": opts.chunk_size, "refine": opts.refine, "bounds": opts.bounds},
+    )
     # The verdict first, then the files: a failing write can never hide it (and is then exit 4).
     lines = summary_lines(report)
     keep = ("verdict", "warning") if quiet else ("",)

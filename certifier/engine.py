@@ -22,7 +22,7 @@ import numpy as np
 from certifier.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
 from certifier.bounds import Bounds
 from certifier.checkpoint import Checkpoint
-from certifier.checks import CheckResult, Problem, c3_result, check_c0, check_c1, check_c2, step_block
+from certifier.checks import CheckResult, Problem, c3_block, c3_result, check_c0, check_c1, check_c2
 from certifier.cover import TCover
 from certifier.crosscheck import crosscheck
 from certifier.load import Loaded, with_spec
@@ -53,6 +53,8 @@ class Options:
     checkpoint: str | None = None  # a file of finished C3 blocks, to resume an interrupted run
     cluster: str | None = None  # a Dask scheduler (tcp://HOST:8786, tls://..., or a scheduler file)
     cluster_timeout: float = 600.0  # seconds without any finished block before giving up
+    bounds: str = "linear"  # with refinement: "interval" (IBP) or "linear" (IBP, then the linear relaxation)
+    refine: bool = True  # adaptive cells from the manifest's root grid (False: its uniform grid, as in v1.1)
 
 
 class TooExpensive(Exception):
@@ -83,13 +85,15 @@ class Outcome:
         return self
 
 
-def build_problem(m, pair, z, k, Lz, LK) -> Problem:
+def build_problem(m, pair, z, k, Lz, LK, refine: bool, linear: bool = True) -> Problem:
     """The manifest's problem (covers, centres, rounding bounds) for the loaded pair and networks."""
     from certifier.cover import Grids
 
     target, source = with_spec(pair.target, m.target), with_spec(pair.source, m.source)
     grids = Grids.of_manifest(m)
-    return Problem.on(target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step)
+    return Problem.on(
+        target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step, m.grid if refine else None, linear
+    )
 
 
 def cost_of(loaded: Loaded) -> dict:
@@ -108,12 +112,23 @@ def cost_of(loaded: Loaded) -> dict:
     }
 
 
-def plan(loaded: Loaded, zb: Bounds, kb: Bounds) -> Problem:
+def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, linear: bool = True) -> Problem:
     """The loaded certificate's problem, on the grids built at loading."""
     m = loaded.manifest
     target, source = with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source)
     return Problem.on(
-        target, source, loaded.z, loaded.k, zb.used, kb.used, m.epsilon, m.delta, loaded.grids, m.grid.state_step
+        target,
+        source,
+        loaded.z,
+        loaded.k,
+        zb.used,
+        kb.used,
+        m.epsilon,
+        m.delta,
+        loaded.grids,
+        m.grid.state_step,
+        m.grid if refine else None,
+        linear,
     )
 
 
@@ -229,6 +244,8 @@ def payload_of(loaded: Loaded, p: Problem) -> Payload:
         p.Lz,
         p.LK,
         own_fingerprint(),
+        p.refine is not None,
+        p.refine is None or p.refine.linear,
     )
 
 
@@ -240,7 +257,7 @@ def run(
 ) -> Outcome:
     """Run the checks; ``say`` receives diagnostics, ``progress(done_blocks, total, cells)``."""
     t0 = time.perf_counter()
-    c0, zb, kb = check_c0(loaded)
+    c0, zb, kb = check_c0(loaded, opts.refine)
     out = Outcome([c0], zb, kb)
     if not c0.passed and opts.fail_fast:
         return out.stopped(t0)
@@ -256,7 +273,9 @@ def run(
         f"{cost['witnesses']:,} witnesses"
     )
     refuse_if_too_expensive(cost, opts)
-    p = plan(loaded, zb, kb)  # FormatError when a network can leave the float32 range
+    p = plan(
+        loaded, zb, kb, opts.refine, opts.bounds == "linear"
+    )  # FormatError when a network can leave the float32 range
     out.rounding = p.rounding.to_json()
     say(
         f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "
@@ -281,7 +300,7 @@ def run(
     try:
         if 0 not in done:  # calibrate on the first block (it counts: nothing is computed twice)
             tc = time.perf_counter()
-            done[0] = step_block(p, *blocks[0], opts.chunk_size)
+            done[0] = c3_block(p, *blocks[0], opts.chunk_size)
             if ckpt:
                 ckpt.record(0, done[0])
             first_seconds = max(time.perf_counter() - tc, 1e-6)
@@ -299,6 +318,6 @@ def run(
     finally:
         if ckpt:
             ckpt.close()
-    out.checks.append(c3_result(merged))
+    out.checks.append(c3_result(merged, p.refine))
     out.elapsed = time.perf_counter() - t0
     return out

@@ -39,10 +39,60 @@ def z_rounding(p) -> float:
 
 def step_radii(p, r: float) -> tuple[float, float, float]:
     """kappa = L_K max(r, rho_j) + K's rounding; rho = L_x r + L_u kappa; rho_hat = L_xh r + L_uh rho_j."""
-    kappa = p.LK * max(r, p.rho) + k_rounding(p)
-    rho = p.target.lipschitz.x * r + p.target.lipschitz.u * kappa
-    rhoh = p.source.lipschitz.x * r + p.source.lipschitz.u * p.rho
+    kappa = leaf_kappa_lipschitz(p, r, r, p.rho)
+    rho, rhoh = leaf_successor_radii(p, r, r, p.rho, kappa)
     return kappa, rho, rhoh
+
+
+# ----------------------------------------------------------------------------- adaptive leaves
+# A leaf has half-widths per dimension; r_x is the largest over the target's, r_xh over the source's,
+# rho_u over the input's (each system's constants bound its own coordinates' distances).
+
+
+def leaf_kappa_lipschitz(p, rx, rxh, ru):
+    """kappa from K's Lipschitz bound: L_K max(r_x, r_xh, rho_u) + K's rounding."""
+    return p.LK * np.maximum(np.maximum(rx, rxh), ru) + k_rounding(p)
+
+
+def leaf_kappa_interval(p, k: np.ndarray, klo: np.ndarray, khi: np.ndarray) -> np.ndarray:
+    """kappa from K's interval range [klo, khi] over the leaf (exact K enclosed): the largest distance
+    from the centre's float64 K to it, rounded up, plus K's rounding (the deployed K's distance to the
+    exact one)."""
+    with np.errstate(invalid="ignore"):
+        reach = np.max(np.maximum(khi - k, k - klo), axis=1)
+    return np.nextafter(reach * (1 + 4 * EPS), np.inf) + k_rounding(p)
+
+
+def leaf_successor_radii(p, rx, rxh, ru, kappa):
+    """rho = L_x r_x + L_u kappa (target successor); rho_hat = L_xh r_xh + L_uh rho_u (source successor)."""
+    rho = p.target.lipschitz.x * rx + p.target.lipschitz.u * kappa
+    rhoh = p.source.lipschitz.x * rxh + p.source.lipschitz.u * ru
+    return rho, rhoh
+
+
+def leaf_out_radius(p, rx, rxh):
+    """The out test's Lipschitz radius: L_z max(r_x, r_xh) + z's rounding."""
+    return p.Lz * np.maximum(rx, rxh) + z_rounding(p)
+
+
+def leaf_keep_window(p, rx, rxh):
+    """A leaf may meet T only if ||h(x) - hh(xh)|| <= eps + L_h r_x + L_hh r_xh."""
+    return p.eps + p.target.lipschitz.h * rx + p.source.lipschitz.h * rxh
+
+
+def leaf_successor_z_radius(p, rho, rhoh):
+    """(d) by Lipschitz: z(y, yh) - L_z max(rho, rho_hat) (- z's rounding) > delta."""
+    return p.Lz * np.maximum(rho, rhoh) + z_rounding(p)
+
+
+def successor_box(v: np.ndarray, rho, rhoh, y_round, yh_round, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box (d) bounds z over by intervals: B(y, rho + c(y)) x B(yh, rho_hat + c(yh)), rounded outward
+    (``v`` holds the rows (y, yh); the first ``n`` columns are y)."""
+    rad = np.empty_like(v)
+    rad[:, :n] = (rho + y_round)[:, None]
+    rad[:, n:] = (rhoh + yh_round)[:, None]
+    rad = np.nextafter(rad * (1 + 4 * EPS), np.inf)
+    return np.nextafter(v - rad, -np.inf), np.nextafter(v + rad, np.inf)
 
 
 def out_radius(p, r: float) -> float:
@@ -75,9 +125,11 @@ def exemption_radius(p, rhoh: float) -> float:
     return rhoh + delta(p)
 
 
-def output_slack(target_lip, source_lip, r: float, rho: float) -> float:
-    """C0: the smallest cells leave output slack when L_h L_x r + L_hh (L_xh r + L_uh rho) < eps."""
-    return target_lip.h * target_lip.x * r + source_lip.h * (source_lip.x * r + source_lip.u * rho)
+def output_slack(target_lip, source_lip, r: float, rho: float, r_hat: float | None = None) -> float:
+    """C0: the smallest cells leave output slack when L_h L_x r + L_hh (L_xh r_hat + L_uh rho) < eps
+    (r_hat = r on a uniform grid)."""
+    rh = r if r_hat is None else r_hat
+    return target_lip.h * target_lip.x * r + source_lip.h * (source_lip.x * rh + source_lip.u * rho)
 
 
 def keep_window(eps: float, target_lip, source_lip, r: float) -> float:

@@ -14,6 +14,13 @@ GROUPS = ("violated", "inconclusive", "tightest")
 SUBCHECKS = ("b_domain", "c_output", "d_relation")
 
 
+def rank_margin(margin):
+    """Margins as they are ranked: NaN (a non-finite evaluation) counts as the worst, -inf."""
+    import numpy as np
+
+    return np.where(np.isnan(margin), -np.inf, margin)
+
+
 def merge_worst(rows: list) -> list:
     """The WORST rows with the smallest (margin, cell index, input index): deterministic."""
     return sorted(rows, key=lambda r: r["key"])[:WORST]
@@ -57,6 +64,130 @@ class Tally:
         return Tally(int(obj["failed"]), int(obj["violated"]), float(obj["min_margin"]), worst)
 
 
+BOUNDS = ("lipschitz", "interval", "linear")
+
+
+@dataclass
+class Wins:
+    """How often each sound bound was the tightest, for one margin (over every leaf that computed it)."""
+
+    lipschitz: int = 0
+    interval: int = 0
+    linear: int = 0
+
+    def __add__(self, other: Wins) -> Wins:
+        return Wins(*(getattr(self, b) + getattr(other, b) for b in BOUNDS))
+
+    def to_json(self) -> dict:
+        return {b: getattr(self, b) for b in BOUNDS}
+
+
+@dataclass
+class BoundWins:
+    """Which bound won the out test (an upper bound of z), kappa (K's range) and (d) (a lower bound of z)."""
+
+    out: Wins = field(default_factory=Wins)
+    kappa: Wins = field(default_factory=Wins)
+    d: Wins = field(default_factory=Wins)
+
+    KINDS = ("out", "kappa", "d")
+
+    def add(self, kind: str, lipschitz, interval, won_linear, smaller: bool) -> None:
+        """Count, per row, whether the Lipschitz or the interval bound was tighter (the linear relaxation
+        counts where it improved on both: ``won_linear``)."""
+        import numpy as np
+
+        w = getattr(self, kind)
+        lin = np.zeros(len(lipschitz), bool) if won_linear is None else won_linear
+        iv = (interval < lipschitz) if smaller else (interval > lipschitz)
+        w.linear += int(lin.sum())
+        w.interval += int((iv & ~lin).sum())
+        w.lipschitz += int((~iv & ~lin).sum())
+
+    def __add__(self, other: BoundWins) -> BoundWins:
+        return BoundWins(*(getattr(self, k) + getattr(other, k) for k in self.KINDS))
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k).to_json() for k in self.KINDS}
+
+    @staticmethod
+    def from_json(obj: dict) -> BoundWins:
+        return BoundWins(*(Wins(**{b: int(obj[k][b]) for b in BOUNDS}) for k in BoundWins.KINDS))
+
+
+@dataclass
+class TreeStats:
+    """The refinement of some root cells: what the leaves were, how deep, and which bounds decided."""
+
+    roots: int = 0  # root (cell, input) pairs refined (root cells out at once are not among them)
+    tests: int = 0  # leaves tested at all (evaluations, plus leaves found out or missing T first)
+    leaves: int = 0  # final leaves: out, exempt, passed or failed
+    dropped: int = 0  # leaves that cannot meet T (no point of R in them)
+    split: int = 0  # leaves split into two
+    depth: dict[int, int] = field(default_factory=dict)  # final leaves by depth (the number of halvings)
+    max_levels: tuple[int, ...] = ()  # per dimension, the most halvings of a final leaf
+    peak_leaves: int = 0  # leaves held at once (memory), at most
+    wins: BoundWins = field(default_factory=BoundWins)
+
+    def finish(self, lvl) -> None:
+        """Count final leaves with these levels (rows of per-dimension halvings)."""
+        import numpy as np
+
+        if len(lvl) == 0:
+            return
+        self.leaves += len(lvl)
+        d, c = np.unique(lvl.sum(axis=1), return_counts=True)
+        for depth, count in zip(d.tolist(), c.tolist()):
+            self.depth[depth] = self.depth.get(depth, 0) + count
+        top = lvl.max(axis=0).tolist()
+        self.max_levels = tuple(top) if not self.max_levels else tuple(max(a, b) for a, b in zip(self.max_levels, top))
+
+    def __add__(self, other: TreeStats) -> TreeStats:
+        depth = dict(self.depth)
+        for k, v in other.depth.items():
+            depth[k] = depth.get(k, 0) + v
+        a, b = self.max_levels, other.max_levels
+        levels = tuple(max(x, y) for x, y in zip(a, b)) if a and b else (a or b)
+        return TreeStats(
+            self.roots + other.roots,
+            self.tests + other.tests,
+            self.leaves + other.leaves,
+            self.dropped + other.dropped,
+            self.split + other.split,
+            dict(sorted(depth.items())),
+            levels,
+            max(self.peak_leaves, other.peak_leaves),
+            self.wins + other.wins,
+        )
+
+    def to_json(self) -> dict:
+        return {
+            "roots": self.roots,
+            "tests": self.tests,
+            "leaves": self.leaves,
+            "dropped": self.dropped,
+            "split": self.split,
+            "depth": {str(k): v for k, v in sorted(self.depth.items())},
+            "max_levels": list(self.max_levels),
+            "peak_leaves": self.peak_leaves,
+            "wins": self.wins.to_json(),
+        }
+
+    @staticmethod
+    def from_json(obj: dict) -> TreeStats:
+        return TreeStats(
+            int(obj["roots"]),
+            int(obj["tests"]),
+            int(obj["leaves"]),
+            int(obj["dropped"]),
+            int(obj["split"]),
+            {int(k): int(v) for k, v in obj["depth"].items()},
+            tuple(int(v) for v in obj["max_levels"]),
+            int(obj["peak_leaves"]),
+            BoundWins.from_json(obj["wins"]),
+        )
+
+
 @dataclass
 class StepResult:
     """C3 over a block of T-cover cells (or, added up, over all of them)."""
@@ -67,12 +198,14 @@ class StepResult:
     pairs: int = 0
     exempt: int = 0
     nonfinite: int = 0
+    evaluations: int = 0  # (cell, input) pairs whose K and successors were evaluated, at every depth
     b_domain: Tally = field(default_factory=Tally)
     c_output: Tally = field(default_factory=Tally)
     d_relation: Tally = field(default_factory=Tally)
+    tree: TreeStats | None = None  # adaptive refinement only
     failures: list = field(default_factory=list, repr=False)  # (x, x_hat, u_hat) rows for the trainer only
 
-    COUNTS = ("cells", "out_cells", "active_cells", "pairs", "exempt", "nonfinite")
+    COUNTS = ("cells", "out_cells", "active_cells", "pairs", "exempt", "nonfinite", "evaluations")
 
     def tally(self, name: str) -> Tally:
         return getattr(self, name)
@@ -81,6 +214,8 @@ class StepResult:
         out = StepResult(**{k: getattr(self, k) + getattr(other, k) for k in self.COUNTS})
         for name in SUBCHECKS:
             setattr(out, name, self.tally(name) + other.tally(name))
+        if self.tree is not None or other.tree is not None:
+            out.tree = (self.tree or TreeStats()) + (other.tree or TreeStats())
         return out
 
     @property
@@ -97,13 +232,16 @@ class StepResult:
         return out
 
     def to_json(self) -> dict:
-        return {**{k: getattr(self, k) for k in self.COUNTS}, **{n: self.tally(n).to_json() for n in SUBCHECKS}}
+        out = {**{k: getattr(self, k) for k in self.COUNTS}, **{n: self.tally(n).to_json() for n in SUBCHECKS}}
+        out["tree"] = None if self.tree is None else self.tree.to_json()
+        return out
 
     @staticmethod
     def from_json(obj: dict) -> StepResult:
         out = StepResult(**{k: int(obj[k]) for k in StepResult.COUNTS})
         for name in SUBCHECKS:
             setattr(out, name, Tally.from_json(obj[name]))
+        out.tree = None if obj.get("tree") is None else TreeStats.from_json(obj["tree"])
         return out
 
 

@@ -51,6 +51,20 @@ class Grid:
     initial_step: float
     witness_step: float | None = None
     witness_points: tuple[tuple[float, ...], ...] | None = None
+    # Adaptive refinement (format 1.2): the smallest cells a root cell may be split into, and the weight
+    # of each dimension (x, then x_hat, then u_hat) when choosing where to split. None: the root steps
+    # (no splitting) and weight 1 everywhere.
+    min_state_step: float | None = None
+    min_input_step: float | None = None
+    split_weights: tuple[float, ...] | None = None
+
+    @property
+    def finest_state_step(self) -> float:
+        return self.state_step if self.min_state_step is None else self.min_state_step
+
+    @property
+    def finest_input_step(self) -> float:
+        return self.input_step if self.min_input_step is None else self.min_input_step
 
     def to_json(self) -> dict:
         w: dict[str, Any] = {}
@@ -58,12 +72,18 @@ class Grid:
             w["step"] = self.witness_step
         if self.witness_points is not None:
             w["points"] = [list(p) for p in self.witness_points]
-        return {
+        out: dict[str, Any] = {
             "state_step": self.state_step,
             "input_step": self.input_step,
             "initial_step": self.initial_step,
             "witnesses": w,
         }
+        for key in ("min_state_step", "min_input_step"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        if self.split_weights is not None:
+            out["split_weights"] = list(self.split_weights)
+        return out
 
 
 @dataclass(frozen=True)
@@ -192,10 +212,43 @@ def _show(v: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def _weights(grid: _Fields) -> tuple[float, ...] | None:
+    v = grid.raw("split_weights", optional=True)
+    if v is None:
+        return None
+    if not isinstance(v, list) or not v or not all(_finite_number(a) and a > 0 for a in v):
+        raise FormatError(
+            grid.file, "grid.split_weights", f"must be a non-empty list of finite numbers > 0, got {_show(v)}"
+        )
+    return tuple(float(a) for a in v)
+
+
+MAX_LEVELS = 30  # halvings of a root cell along one dimension, at most
+
+
 def _check_steps(file: str, m: Manifest) -> None:
     """Each step against the boxes it divides: the cell count along every dimension, in Python ints."""
     g = m.grid
+    for key, fine, coarse in (
+        ("grid.min_state_step", g.min_state_step, g.state_step),
+        ("grid.min_input_step", g.min_input_step, g.input_step),
+    ):
+        if fine is None:
+            continue
+        if fine > coarse:
+            raise FormatError(file, key, f"= {fine!r} is above the root step {coarse!r}")
+        if coarse / fine > 2.0**MAX_LEVELS:
+            raise FormatError(file, key, f"= {fine!r} is more than 2**{MAX_LEVELS} times finer than the root step")
+    dims = m.target.states.dim + m.source.states.dim + m.source.inputs.dim
+    if g.split_weights is not None and len(g.split_weights) != dims:
+        raise FormatError(
+            file,
+            "grid.split_weights",
+            f"has {len(g.split_weights)} entries, needs one per dimension of x, x_hat and u_hat ({dims})",
+        )
     steps = [
+        ("grid.min_state_step", g.min_state_step, [("systems.target.states", m.target.states)]),
+        ("grid.min_input_step", g.min_input_step, [("systems.source.inputs", m.source.inputs)]),
         (
             "grid.state_step",
             g.state_step,
@@ -300,6 +353,9 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
             initial_step=grid.number("initial_step", positive=True),
             witness_step=wstep,
             witness_points=wpoints,
+            min_state_step=grid.number("min_state_step", positive=True, optional=True),
+            min_input_step=grid.number("min_input_step", positive=True, optional=True),
+            split_weights=_weights(grid),
         ),
         model_sha256=_hex(model, "sha256"),
         model_file=model.string("file", optional=True) or "model.onnx",

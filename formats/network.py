@@ -163,22 +163,14 @@ class Network:
         return self.layers[-1] if self.layers and isinstance(self.layers[-1], Clamp) else None
 
     def forward(self, v: np.ndarray) -> np.ndarray:
-        """Evaluate on rows of ``v`` (N, in_dim), in float64.
-
-        Rows go through the layers in blocks of exactly ``BLOCK`` rows (the last one padded), so a
-        row's result does not depend on how many rows came with it: BLAS picks other kernels for
-        small batches, whose rounding differs. This is what makes certifier results identical for
-        every chunk size.
-        """
+        """Evaluate on rows of ``v`` (N, in_dim), in float64, in fixed blocks of rows (``blocked``):
+        a row's result does not depend on how many rows came with it, which is what makes certifier
+        results identical for every chunk size."""
         v = np.asarray(v, dtype=np.float64)
-        n = v.shape[0]
-        if n == 0:
+        if v.shape[0] == 0:
             return np.zeros((0, self.out_dim))
-        pad = (-n) % BLOCK
-        if pad:
-            v = np.concatenate([v, np.zeros((pad, v.shape[1]))])
-        out = np.concatenate([self._forward(v[i : i + BLOCK]) for i in range(0, v.shape[0], BLOCK)])
-        return out[:n]
+        (out,) = blocked(lambda a: (self._forward(a),), v)
+        return out
 
     def _forward(self, v: np.ndarray) -> np.ndarray:
         out = np.array(v, dtype=np.float64)
@@ -188,11 +180,26 @@ class Network:
         return out
 
     def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """An outward-rounded enclosure of the network's image of the box [lo, hi]."""
+        """An outward-rounded enclosure of the network's image of the box [lo, hi] (rows: boxes)."""
         lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         for layer in self.layers:
             lo, hi = layer.interval(lo, hi)
         return lo, hi
+
+
+def blocked(fn, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``fn`` applied to the rows of ``arrays`` in blocks of exactly ``BLOCK`` rows (the last padded with
+    zeros), results concatenated and cut to the row count. BLAS picks other kernels for other batch
+    sizes, whose rounding differs: fixed blocks make each row's result independent of its batch."""
+    arrays = tuple(np.asarray(a, dtype=np.float64) for a in arrays)
+    n = arrays[0].shape[0]
+    if n == 0:
+        return tuple(fn(*arrays))
+    pad = (-n) % BLOCK
+    if pad:
+        arrays = tuple(np.concatenate([a, np.zeros((pad, *a.shape[1:]))]) for a in arrays)
+    parts = [fn(*(a[i : i + BLOCK] for a in arrays)) for i in range(0, n + pad, BLOCK)]
+    return tuple(np.concatenate([p[j] for p in parts])[:n] for j in range(len(parts[0])))
 
 
 def mlp(weights: list[tuple[np.ndarray, np.ndarray]], inputs: tuple[str, ...], clamp=None) -> Network:

@@ -104,6 +104,7 @@ def initial_witnesses(loaded: Loaded, xh0: np.ndarray) -> np.ndarray:
         loaded.k,
         lipschitz_bounds(loaded.z).used,
         lipschitz_bounds(loaded.k).used,
+        True,
     )
     grid = p.s0grid
     idx = np.clip(np.floor((xh0 - grid.low) / grid.steps).astype(np.int64), 0, grid.counts - 1)

@@ -313,7 +313,7 @@ def test_onnxruntime_is_compared_where_the_checks_look(linear_cert, monkeypatch)
         if "c" not in seen:  # the first cell centre the sample takes
             from certifier.engine import plan
 
-            p = plan(loaded, *X_bounds(loaded))
+            p = plan(loaded, *X_bounds(loaded), True)
             _idx, X0, XH0 = p.tcover.cells(*p.tcover.blocks(16384)[0])
             seen["c"] = np.concatenate([X0[0], XH0[0]])
         at = np.all(np.abs(np.concatenate([x, xh], 1) - seen["c"]) < 1e-12, axis=1)

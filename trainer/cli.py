@@ -39,6 +39,8 @@ from rich.console import Console  # noqa: E402
 @click.option("--state-step", type=float, default=None)
 @click.option("--input-step", type=float, default=None)
 @click.option("--initial-step", type=float, default=None)
+@click.option("--min-state-step", type=float, default=None, help="Adaptive cells: split root cells down to this.")
+@click.option("--min-input-step", type=float, default=None, help="Adaptive cells: split input cells down to this.")
 @click.option("--max-minutes", type=float, default=None, help="Training budget (default 9).")
 @click.option("--max-rounds", type=int, default=None, help="Certification rounds at most.")
 @click.option(
@@ -65,6 +67,8 @@ def main(
     state_step,
     input_step,
     initial_step,
+    min_state_step,
+    min_input_step,
     max_minutes,
     max_rounds,
     device,
@@ -84,6 +88,8 @@ def main(
         state_step=state_step,
         input_step=input_step,
         initial_step=initial_step,
+        min_state_step=min_state_step,
+        min_input_step=min_input_step,
         max_minutes=max_minutes,
         max_rounds=max_rounds,
         device=device,

@@ -27,6 +27,8 @@ class TrainConfig:
     state_step: float = 0.01
     input_step: float = 0.01
     initial_step: float = 0.01
+    min_state_step: float | None = None  # adaptive cells: the certifier may split root cells down to these
+    min_input_step: float | None = None
     eta: float = 0.05  # the paper's robustness parameter: logit margins are scaled from it
     gamma: float = 0.02  # the paper's output margin (n_cond2 / n_cond3 threshold: eps - gamma)
     z_hidden: list[int] = field(default_factory=lambda: [16, 16])
@@ -103,6 +105,10 @@ def load_config(case: str | None, config_file: str | None, preset: str, override
     values.update({k: v for k, v in overrides.items() if v is not None})
     values["case"] = case or values.get("case", "demo")
     cfg = dataclasses.replace(base, **values)
+    for key in ("min_state_step", "min_input_step"):
+        val = getattr(cfg, key)
+        if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0):
+            raise SettingError(f"{key} must be a number > 0, got {val!r}")
     for key in ("epsilon", "state_step", "input_step", "initial_step", "lr", "max_minutes"):
         if not getattr(cfg, key) > 0:
             raise FormatError(config_file or "flags", key, f"must be > 0, got {getattr(cfg, key)}")

@@ -8,6 +8,7 @@ import torch
 
 from cases.system import Pair
 from certifier.bounds import lipschitz_bounds
+from certifier.refine import measure_split_weights
 from formats.certificate import write_certificate
 from formats.manifest import Grid
 from trainer.train import Trainer
@@ -17,7 +18,11 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
     cfg = tr.cfg
     z, k = tr.exported()
     zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
-    rounding = tr.problem.with_networks(z, k, zb.used, kb.used).rounding
+    final = tr.problem.with_networks(z, k, zb.used, kb.used)
+    rounding = final.rounding
+    weights = None
+    if final.refine is not None:  # measured once here, so the certifier's tree is the same everywhere
+        weights = tuple(float(f"{w:.6g}") for w in measure_split_weights(final))
     last = tr.history[tr.best[3]] if tr.best else None
     return write_certificate(
         out_dir,
@@ -26,7 +31,15 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
         k,
         epsilon=cfg.epsilon,
         delta=cfg.delta,
-        grid=Grid(cfg.state_step, cfg.input_step, cfg.initial_step, witness_step=cfg.initial_step),
+        grid=Grid(
+            cfg.state_step,
+            cfg.input_step,
+            cfg.initial_step,
+            witness_step=cfg.initial_step,
+            min_state_step=cfg.min_state_step,
+            min_input_step=cfg.min_input_step,
+            split_weights=weights,
+        ),
         training={
             "eta": cfg.eta,
             "gamma": cfg.gamma,

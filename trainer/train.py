@@ -29,7 +29,7 @@ import torch
 
 from cases.system import Pair, closed_loop_step
 from certifier.bounds import lipschitz_bounds
-from certifier.checks import Problem, check_c2, step_block
+from certifier.checks import Problem, c3_block, check_c2
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
@@ -131,6 +131,8 @@ class Trainer:
             cfg.input_step,
             cfg.initial_step,
             cfg.initial_step,
+            min_state_step=cfg.min_state_step,
+            min_input_step=cfg.min_input_step,
         )
         self.tcover = self.problem.tcover
         self.k_rounding = self.problem.k_error
@@ -263,7 +265,7 @@ class Trainer:
         c2 = check_c2(p, cfg.chunk_size)
         failed, pairs, fails = 0, 0, []
         for a, b in self.round_blocks:
-            res = step_block(p, a, b, cfg.chunk_size, collect=collect)
+            res = c3_block(p, a, b, cfg.chunk_size, collect=collect)  # adaptive when the config asks
             failed += res.failed_pairs
             pairs += res.pairs - res.exempt
             fails.extend(res.failures)

@@ -1,0 +1,547 @@
+"""C3 on adaptive cells: root cells from the manifest's grid, split where a check fails only inconclusively.
+
+A leaf is a box in the joint space (x, x_hat, u_hat): per dimension d a level k_d and an index i_d, the
+interval [low_d + i_d w_d, low_d + (i_d + 1) w_d] with w_d = root_step_d / 2**k_d. Children halve one
+dimension, so the leaves of a root always tile it exactly, whatever was split (docs/certificate-spec.md,
+"Adaptive cells"). Each leaf is checked on its own with the better of two sound bounds per margin
+(``certifier.margins``): Lipschitz radii per subsystem, or interval bounds (IBP) of the networks over the
+leaf's box, and for z a linear relaxation (``certifier.relaxation``) where those two fail.
+
+Outcome of a leaf: dropped (misses T), out (no point in R), exempt (the source has left Xh), passed,
+failed (violated at its centre, non-finite, or inconclusive at the minimum size) or split (inconclusive
+with room to split: its two children are checked instead). The split dimension is the splittable one with
+the largest ``weight_d * w_d`` (the manifest's ``grid.split_weights``; ties: the lowest d), a function of
+the leaf alone, so the tree, and with it every count and margin, is the same for any chunk size, worker
+count or order of processing. Each root is refined depth-first in batches of at most ``chunk`` leaves:
+memory is bounded by ``chunk * (depth + 2)`` leaves, the depth by the manifest's minimum steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cases.system import closed_loop_step
+from certifier import margins as M
+from certifier.relaxation import interval_bounds, linear_lower, linear_range, supports
+from certifier.results import WORST, StepResult, TreeStats, rank_margin
+from certifier.rows import row_max, row_max_abs, row_min
+
+INF = np.inf
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """How root cells are split: the joint box's lows, the root widths, the most halvings and the weights
+    per dimension (x, then x_hat, then u_hat)."""
+
+    low: np.ndarray
+    steps: np.ndarray
+    mag: np.ndarray
+    max_level: np.ndarray
+    weights: np.ndarray
+    n: int
+    nh: int
+    linear: bool = True  # escalate to the linear relaxation where intervals do not decide
+
+    @staticmethod
+    def of(state_grid, input_grid, n: int, nh: int, grid, linear: bool = True) -> Refinement:
+        """From the root grids (``AxisGrid`` over X x Xh and over Uh) and the manifest's ``Grid``."""
+        low = np.r_[state_grid.low, input_grid.low].astype(np.float64)
+        steps = np.r_[state_grid.steps, input_grid.steps].astype(np.float64)
+        high = low + steps * np.r_[state_grid.counts, input_grid.counts]
+        finest = np.r_[
+            np.full(n + nh, grid.finest_state_step if grid.min_state_step is not None else np.inf),
+            np.full(input_grid.steps.size, grid.finest_input_step if grid.min_input_step is not None else np.inf),
+        ]
+        levels = np.zeros(steps.size, dtype=np.int64)
+        for d in range(steps.size):
+            while levels[d] < 60 and steps[d] / 2.0 ** (levels[d] + 1) >= finest[d] * (1 - 1e-12):
+                levels[d] += 1
+        weights = np.ones(steps.size) if grid.split_weights is None else np.asarray(grid.split_weights, np.float64)
+        return Refinement(low, steps, np.maximum(np.abs(low), np.abs(high)), levels, weights, n, nh, linear)
+
+    @property
+    def dims(self) -> int:
+        return int(self.steps.size)
+
+    @property
+    def max_depth(self) -> int:
+        return int(self.max_level.sum())
+
+    @property
+    def splits(self) -> bool:
+        return bool(self.max_level.any())
+
+    def finest_half_widths(self) -> np.ndarray:
+        return self.half_widths(self.max_level[None, :])[0]
+
+    def widths(self, lvl: np.ndarray) -> np.ndarray:
+        return self.steps * np.ldexp(1.0, -lvl)
+
+    def half_widths(self, lvl: np.ndarray) -> np.ndarray:
+        """Half the width, widened by 4 ulps of itself and of the box's magnitude (the centres are rounded)."""
+        w = self.widths(lvl)
+        return np.nextafter(w / 2.0 * (1.0 + 4 * M.EPS) + 4 * M.EPS * self.mag, INF)
+
+    def centres(self, lvl: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        return self.low + (idx + 0.5) * self.widths(lvl)
+
+    @property
+    def groups(self) -> list[np.ndarray]:
+        """The dimensions of x, of x_hat and of u_hat: each system's constants see only the largest
+        half-width among its own coordinates."""
+        n, ns = self.n, self.n + self.nh
+        return [np.arange(0, n), np.arange(n, ns), np.arange(ns, self.dims)]
+
+    def choose(self, lvl: np.ndarray, room: np.ndarray) -> np.ndarray:
+        """The dimension to halve per row: in each group (x, x_hat, u_hat) the widest dimension with room
+        (ties: the lowest), scored by the group's largest weight times that width; the best score wins
+        (ties: the lowest dimension). A function of the levels and the manifest alone."""
+        widths = np.where(room, self.widths(lvl), -1.0)
+        best = np.full(len(lvl), -np.inf)
+        pick = np.zeros(len(lvl), dtype=np.int64)
+        for g in self.groups:
+            if not len(g):
+                continue
+            j = g[np.argmax(widths[:, g], axis=1)]
+            w = widths[np.arange(len(lvl)), j]
+            score = np.where(w > 0, float(self.weights[g].max()) * w, -np.inf)
+            better = score > best
+            best = np.where(better, score, best)
+            pick = np.where(better, j, pick)
+        return pick
+
+    def split(self, lvl: np.ndarray, idx: np.ndarray, times=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(splittable rows, children's levels, children's indices): each splittable row is halved along
+        its best dimension, and its halves again ``times - 1`` more times (per row, 1 when None) without
+        being checked in between (they are predicted to fail); rows at the minimum size stay."""
+        room = lvl < self.max_level
+        can = room.any(axis=1)
+        todo = np.ones(int(can.sum()), np.int64) if times is None else np.asarray(times, np.int64)[can]
+        out_l, out_i = [lvl[:0]], [idx[:0]]
+        cur_l, cur_i = lvl[can], idx[can]
+        while len(cur_l):
+            room = cur_l < self.max_level
+            go = room.any(axis=1) & (todo > 0)
+            out_l.append(cur_l[~go])
+            out_i.append(cur_i[~go])
+            cur_l, cur_i, todo = cur_l[go], cur_i[go], todo[go] - 1
+            if not len(cur_l):
+                break
+            d = self.choose(cur_l, room[go])
+            rows = np.arange(len(d))
+            lo_l, lo_i = cur_l.copy(), cur_i.copy()
+            lo_l[rows, d] += 1
+            lo_i[rows, d] *= 2
+            hi_i = lo_i.copy()
+            hi_i[rows, d] += 1
+            cur_l, cur_i, todo = (
+                np.concatenate([lo_l, lo_l]),
+                np.concatenate([lo_i, hi_i]),
+                np.concatenate([todo, todo]),
+            )
+        return can, np.concatenate(out_l), np.concatenate(out_i)
+
+
+def _outward(c: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A box holding [c - r, c + r] exactly (r >= 0 per row or per entry)."""
+    return np.nextafter(c - r, -INF), np.nextafter(c + r, INF)
+
+
+def out_test(p, lo: np.ndarray, hi: np.ndarray, zc: np.ndarray, rx: np.ndarray, rxh: np.ndarray, stats: TreeStats):
+    """Rows whose state box holds no point with z >= 0: the smallest of three upper bounds of the exact z
+    over the box (Lipschitz from the centre; IBP and the linear relaxation only where the centre itself is
+    below -delta and the cheaper bounds do not decide: elsewhere no upper bound can)."""
+    dl = M.delta(p)
+    ub = zc + M.leaf_out_radius(p, rx, rxh)
+    out = np.isfinite(zc) & (ub + M.arithmetic(ub, dl) < -dl)
+    wins = stats.wins.out
+    wins.lipschitz += int(out.sum())
+    hope = np.nonzero(~out & np.isfinite(zc) & (zc + M.z_rounding(p) + M.arithmetic(zc, dl) < -dl))[0]
+    if len(hope):
+        _, ibp = interval_bounds(p.z, lo[hope], hi[hope])
+        ub_h = np.fmin(ub[hope], ibp[:, 0])
+        ok = ub_h + M.arithmetic(ub_h, dl) < -dl
+        wins.interval += int(ok.sum())
+        rest = hope[~ok]
+        if len(rest) and p.refine.linear and supports(p.z):
+            lin = -linear_lower(p.z, lo[rest], hi[rest], -1.0)
+            ub_l = np.fmin(ub_h[~ok], lin)
+            ok_l = ub_l + M.arithmetic(ub_l, dl) < -dl
+            wins.linear += int(ok_l.sum())
+            out[rest[ok_l]] = True
+        out[hope[ok]] = True
+    return out
+
+
+def refine_block(p, start: int, stop: int, chunk: int, collect: int = 0) -> StepResult:
+    """C3 on the root cells of base indices [start, stop) of the T-cover, refined (see the module doc)."""
+    ref: Refinement = p.refine
+    idx, X, XH = p.tcover.cells(start, stop)
+    st = StepResult(cells=len(X), tree=TreeStats())
+    if len(X) == 0:
+        return st
+    n, nh = ref.n, ref.nh
+    ns = n + nh
+    hw = ref.half_widths(np.zeros((1, ref.dims), dtype=np.int64))[0]
+    rx, rxh = np.full(len(X), hw[:n].max()), np.full(len(X), hw[n:ns].max())
+    zc = p.zval(X, XH)
+    cerr = row_max_abs(p.target.output(X, np) - p.source.output(XH, np))
+    st.nonfinite += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
+    lo, hi = _outward(np.concatenate([X, XH], axis=1), hw[:ns])
+    out = out_test(p, lo, hi, zc, rx, rxh, st.tree)
+    st.out_cells += int(out.sum())
+    st.tree.finish(np.zeros((int(out.sum()), ref.dims), dtype=np.int64))
+    act = np.nonzero(~out)[0]
+    st.active_cells = len(act)
+    J = len(p.ucentres)
+    uidx = np.stack(np.unravel_index(np.arange(J), tuple(p.ugrid.counts)), axis=-1).astype(np.int64)
+    per = max(1, chunk // J)
+    for a0 in range(0, len(act), per):
+        rows = act[a0 : a0 + per]
+        ci = np.repeat(rows, J)
+        leaf_idx = np.concatenate([idx[ci], np.tile(uidx, (len(rows), 1))], axis=1)
+        st.tree.roots += len(ci)
+        stack = [(np.zeros_like(leaf_idx), leaf_idx, np.ones(len(ci), dtype=bool))]
+        while stack:
+            lvl, li, is_root = stack.pop()
+            split = _check_leaves(p, ref, lvl, li, is_root, st, collect)
+            if split is not None and len(split[0]):
+                l2, i2 = split
+                for s0 in range(0, len(l2), chunk):
+                    stack.append((l2[s0 : s0 + chunk], i2[s0 : s0 + chunk], np.zeros(len(l2[s0 : s0 + chunk]), bool)))
+            st.tree.peak_leaves = max(st.tree.peak_leaves, sum(len(s[0]) for s in stack))
+    return st
+
+
+def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect: int, probe=None):
+    """Check one batch of leaves; count the final ones into ``st``; return the children of the leaves to
+    split (levels, indices). ``probe`` (an array, one entry per leaf) receives each checked leaf's
+    smallest margin (+inf where the leaf is dropped, out or exempt): used to measure split weights."""
+    tree = st.tree
+    n, nh = ref.n, ref.nh
+    ns = n + nh
+    t, s = p.target, p.source
+    dl = M.delta(p)
+    c = ref.centres(lvl, li)
+    hw = ref.half_widths(lvl)
+    x, xh, uh = c[:, :n], c[:, n:ns], c[:, ns:]
+    rx, rxh, ru = hw[:, :n].max(axis=1), hw[:, n:ns].max(axis=1), hw[:, ns:].max(axis=1)
+    N = len(c)
+    tree.tests += N
+    depth = lvl.sum(axis=1)
+    # A leaf that cannot meet T holds no point of R (roots were kept by the T-cover's own test).
+    hx, hxh = t.output(x, np), s.output(xh, np)
+    cerr = row_max_abs(hx - hxh)
+    window = M.leaf_keep_window(p, rx, rxh)
+    allow = M.case_rounding(hx, x) + M.case_rounding(hxh, xh)
+    allow = allow + M.arithmetic(cerr, window, row_max_abs(hx), row_max_abs(hxh))
+    dropped = ~is_root & np.isfinite(cerr) & (cerr > window + allow)
+    tree.dropped += int(dropped.sum())
+    keep = np.nonzero(~dropped)[0]
+    at = keep
+    c, hw, x, xh, uh = c[keep], hw[keep], x[keep], xh[keep], uh[keep]
+    rx, rxh, ru, lvl, li, depth, cerr = rx[keep], rxh[keep], ru[keep], lvl[keep], li[keep], depth[keep], cerr[keep]
+    is_root = is_root[keep]
+    zc = p.zval(x, xh)
+    # Roots' centres were counted non-finite at the cell level already.
+    st.nonfinite += int(((~np.isfinite(zc) | ~np.isfinite(cerr)) & ~is_root).sum())
+    slo, shi = _outward(c[:, :ns], hw[:, :ns])
+    out = np.zeros(len(c), dtype=bool)
+    non_root = ~is_root
+    if non_root.any():  # roots were tested as whole cells
+        nr = np.nonzero(non_root)[0]
+        out[nr] = out_test(p, slo[nr], shi[nr], zc[nr], rx[nr], rxh[nr], tree)
+    n_out = int(out.sum())
+    st.out_cells += n_out
+    tree.finish(lvl[out])
+    live = np.nonzero(~out)[0]
+    at = at[live]
+    if not len(live):
+        return None
+    c, hw, x, xh, uh = c[live], hw[live], x[live], xh[live], uh[live]
+    rx, rxh, ru, lvl, li, depth = rx[live], rxh[live], ru[live], lvl[live], li[live], depth[live]
+    zc, cerr = zc[live], cerr[live]
+    st.evaluations += len(c)
+    k, y, yh = closed_loop_step(t, s, p.interface, x, xh, uh)
+    y_round = M.case_rounding(y, x, k)
+    yh_round = M.case_rounding(yh, xh, uh)
+    S_low, S_high = s.states.low, s.states.high
+    # The source successor does not depend on K: exempt leaves are decided before anything else.
+    _, rhoh = M.leaf_successor_radii(p, rx, rxh, ru, 0.0)
+    S_mag = float(np.max(np.abs(S_low) + np.abs(S_high)))
+    beyond = row_max(np.maximum(S_low - yh, yh - S_high))
+    yh_mag = row_max_abs(yh)
+    exrad = M.exemption_radius(p, rhoh)
+    exempt = np.isfinite(yh_mag) & (beyond > exrad + yh_round + M.arithmetic(beyond, exrad, yh_mag, S_mag))
+    st.exempt += int(exempt.sum())
+    st.pairs += int(exempt.sum())
+    tree.finish(lvl[exempt])
+    L = np.nonzero(~exempt)[0]
+    at = at[L]
+    if not len(L):
+        return None
+    c, hw, x, xh, uh, k, y, yh = c[L], hw[L], x[L], xh[L], uh[L], k[L], y[L], yh[L]
+    rx, rxh, ru, y_round, yh_round = rx[L], rxh[L], ru[L], y_round[L], yh_round[L]
+    lvl, li, depth, zc, cerr = lvl[L], li[L], depth[L], zc[L], cerr[L]
+    ev = _Pair(p, x, k, y, yh, y_round, yh_round)
+    # kappa from K's Lipschitz bound first; K's interval range only where a margin then fails.
+    kappa = M.leaf_kappa_lipschitz(p, rx, rxh, ru)
+    mb, mc, md, zy, room, err = ev.margins(rx, rxh, ru, kappa)
+    # A centre pair in R whose source successor stays in Xh and whose radius-free check fails is a
+    # genuine counterexample: it fails whatever the bounds, so no tighter bound is tried for it.
+    genuine = (zc >= 0) & (cerr <= p.eps) & np.all((yh >= S_low) & (yh <= S_high), axis=1)
+    viol = {
+        "b_domain": genuine & (room < 0),
+        "c_output": genuine & (err > p.eps),
+        "d_relation": genuine & (zy < 0),
+    }
+    any_viol = viol["b_domain"] | viol["c_output"] | viol["d_relation"]
+    retry = np.nonzero(~((mb >= 0) & (mc >= 0) & (md > 0)) & ~any_viol)[0]
+    kwin = np.zeros(len(kappa), np.int8)  # which bound gave kappa: 0 Lipschitz, 1 interval, 2 linear
+    if len(retry):
+        klo, khi = interval_bounds(p.k, *_outward(c[retry], hw[retry]))
+        kap = np.fmin(kappa[retry], M.leaf_kappa_interval(p, k[retry], klo, khi))
+        better = kap < kappa[retry]
+        kwin[retry[better]] = 1
+        kappa[retry] = kap
+        sub = retry[better]
+        if len(sub):
+            mb[sub], mc[sub], md[sub], _, _, _ = ev.margins(rx, rxh, ru, kappa, sub)
+        # Still failing: K's range by the linear relaxation (two backward passes per output).
+        again = retry[~((mb[retry] >= 0) & (mc[retry] >= 0) & (md[retry] > 0)) & ev.finite_d[retry]]
+        if len(again) and ref.linear and supports(p.k):
+            llo, lhi = linear_range(p.k, *_outward(c[again], hw[again]))
+            kap = np.fmin(kappa[again], M.leaf_kappa_interval(p, k[again], llo, lhi))
+            better = kap < kappa[again]
+            kwin[again[better]] = 2
+            kappa[again] = kap
+            sub = again[better]
+            if len(sub):
+                mb[sub], mc[sub], md[sub], _, _, _ = ev.margins(rx, rxh, ru, kappa, sub)
+    kw = tree.wins.kappa
+    kw.lipschitz += int((kwin == 0).sum())
+    kw.interval += int((kwin == 1).sum())
+    kw.linear += int((kwin == 2).sum())
+    # (d): the lower bound of z over the successor box by intervals, then by the linear relaxation.
+    dw = tree.wins.d
+    hope = np.nonzero(~(md > 0) & ~any_viol & ev.finite_d)[0]
+    dw.lipschitz += int((md > 0).sum())
+    if len(hope):
+        rho, rhoh = M.leaf_successor_radii(p, rx[hope], rxh[hope], ru[hope], kappa[hope])
+        blo, bhi = M.successor_box(
+            np.concatenate([y[hope], yh[hope]], axis=1), rho, rhoh, y_round[hope], yh_round[hope], y.shape[1]
+        )
+        zlo, _ = interval_bounds(p.z, blo, bhi)
+        md_i = np.fmax(md[hope], zlo[:, 0] - dl - M.arithmetic(zlo[:, 0], dl))
+        ok = md_i > 0
+        dw.interval += int(ok.sum())
+        md[hope] = md_i
+        rest = np.nonzero(~ok)[0]
+        if len(rest) and ref.linear and supports(p.z):
+            lin = linear_lower(p.z, blo[rest], bhi[rest], 1.0)
+            md_l = np.fmax(md_i[rest], lin - dl - M.arithmetic(lin, dl))
+            dw.linear += int((md_l > 0).sum())
+            md[hope[rest]] = md_l
+    md = np.where(ev.finite_d, md, np.nan)
+    margins = {"b_domain": mb, "c_output": mc, "d_relation": md}
+    if probe is not None:
+        probe[at] = np.where(np.isnan(mb) | np.isnan(mc) | np.isnan(md), -np.inf, np.minimum(np.minimum(mb, mc), md))
+    failed = {"b_domain": ~(mb >= 0), "c_output": ~(mc >= 0), "d_relation": ~(md > 0)}
+    nonfinite = ~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)
+    any_fail = failed["b_domain"] | failed["c_output"] | failed["d_relation"]
+    inconclusive = any_fail & ~any_viol & ~nonfinite
+    times = _halvings(
+        p,
+        rx[inconclusive],
+        rxh[inconclusive],
+        ru[inconclusive],
+        kappa[inconclusive],
+        {k: v[inconclusive] for k, v in margins.items()},
+    )
+    can, l2, i2 = ref.split(lvl[inconclusive], li[inconclusive], times)
+    to_split = np.zeros(len(md), dtype=bool)
+    to_split[np.nonzero(inconclusive)[0][can]] = True
+    tree.split += int(to_split.sum())
+    final = ~to_split
+    st.nonfinite += int((nonfinite & final).sum())
+    st.pairs += int(final.sum())
+    tree.finish(lvl[final])
+    if collect:
+        bad = any_fail & final
+        if bad.any() and sum(len(f) for f in st.failures) < collect:
+            st.failures.append(np.concatenate([x[bad], xh[bad], uh[bad]], axis=1)[:collect])
+    fi = np.nonzero(final)[0]
+    if len(fi):
+        _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref)
+    return l2, i2
+
+
+def measure_split_weights(p, samples: int = 512) -> np.ndarray:
+    """Weights for ``grid.split_weights``: per dimension, the mean gain in the smallest margin from
+    halving that dimension of a failing root leaf, per unit of its width (so that weight * width
+    estimates what splitting a dimension gains). Measured on a deterministic sample of failing root
+    leaves (the first T-cover cells in order); all ones when none fails. Written into the manifest by
+    the trainer, so the certifier's tree does not depend on the machine that measured them."""
+    ref: Refinement = p.refine
+    roots = []
+    J = len(p.ucentres)
+    uidx = np.stack(np.unravel_index(np.arange(J), tuple(p.ugrid.counts)), axis=-1).astype(np.int64)
+    for a, b in p.tcover.blocks(max(1, samples)):
+        idx, _, _ = p.tcover.cells(a, b)
+        if len(idx):
+            roots.append(np.concatenate([np.repeat(idx, J, axis=0), np.tile(uidx, (len(idx), 1))], axis=1))
+        if sum(len(r) for r in roots) >= 8 * samples:
+            break
+    if not roots:
+        return np.ones(ref.dims)
+    li = np.concatenate(roots)
+    lvl = np.zeros_like(li)
+    scratch = StepResult(tree=TreeStats())
+    base = np.full(len(li), np.inf)
+    _check_leaves(p, ref, lvl, li, np.zeros(len(li), bool), scratch, 0, base)
+    bad = np.nonzero(np.isfinite(base) & (base < 0))[0]
+    if not len(bad):
+        return np.ones(ref.dims)
+    bad = bad[np.linspace(0, len(bad) - 1, min(samples, len(bad))).astype(np.int64)]
+    gains = np.zeros(ref.dims)
+    for g in ref.groups:
+        g = g[ref.max_level[g] > 0]
+        if not len(g):
+            continue
+        # Halve every dimension of the group (its largest half-width is what the constants see).
+        l2, i2 = lvl[bad], li[bad]
+        for d in g:
+            lo_i = i2.copy()
+            lo_i[:, d] *= 2
+            hi_i = lo_i.copy()
+            hi_i[:, d] += 1
+            l2 = l2.copy()
+            l2[:, d] += 1
+            l2, i2 = np.concatenate([l2, l2]), np.concatenate([lo_i, hi_i])
+        m = np.full(len(l2), np.inf)
+        _check_leaves(p, ref, l2, i2, np.zeros(len(l2), bool), scratch, 0, m)
+        child = m.reshape(2 ** len(g), len(bad)).min(axis=0)
+        gain = np.where(np.isfinite(child), child, 0.0) - base[bad]
+        gains[g] = float(np.mean(np.maximum(gain, 0.0))) / float(ref.steps[g].max())
+    if not np.any(gains > 0):
+        return np.ones(ref.dims)
+    w = gains / gains.max()
+    return np.where(w > 0, np.maximum(w, 1e-6), 1e-6)
+
+
+class _Pair:
+    """The margins (b), (c) and the Lipschitz (d) of a batch of (leaf, input) rows for a given kappa."""
+
+    def __init__(self, p, x, k, y, yh, y_round, yh_round) -> None:
+        t, s = p.target, p.source
+        self.p, self.y, self.yh, self.y_round, self.yh_round = p, y, yh, y_round, yh_round
+        self.X_low, self.X_high = t.states.low, t.states.high
+        self.X_mag = float(np.max(np.abs(self.X_low) + np.abs(self.X_high)))
+        self.y_mag, self.yh_mag = row_max_abs(y), row_max_abs(yh)
+        finite_k = np.isfinite(row_max_abs(k))
+        self.finite_b = finite_k & np.isfinite(self.y_mag)
+        self.room = row_min(np.minimum(y - self.X_low, self.X_high - y))
+        hy, hyh = t.output(y, np), s.output(yh, np)
+        self.err = row_max_abs(hy - hyh)
+        self.out_round = (
+            M.case_rounding(hy, y) + t.lipschitz.h * y_round + M.case_rounding(hyh, yh) + s.lipschitz.h * yh_round
+        )
+        self.h_mags = (row_max_abs(hy), row_max_abs(hyh))
+        self.finite_c = self.finite_b & np.isfinite(self.yh_mag) & np.isfinite(self.err)
+        self.zy = p.zval(y, yh)
+        self.finite_d = finite_k & np.isfinite(self.zy)
+
+    def margins(self, rx, rxh, ru, kappa, rows=None):
+        """(mb, mc, md, z(y, yh), room, output error) on ``rows`` (all when None)."""
+        p = self.p
+        sel = slice(None) if rows is None else rows
+        rho, rhoh = M.leaf_successor_radii(p, rx[sel], rxh[sel], ru[sel], kappa[sel])
+        dl = M.delta(p)
+        room, err, zy = self.room[sel], self.err[sel], self.zy[sel]
+        mb = room - rho - dl - self.y_round[sel] - M.arithmetic(room, rho, dl, self.y_mag[sel], self.X_mag)
+        mb = np.where(self.finite_b[sel], mb, np.nan)
+        orad = M.successor_output_radius(p, rho, rhoh)
+        mc = (
+            p.eps
+            - dl
+            - err
+            - orad
+            - self.out_round[sel]
+            - M.arithmetic(p.eps, dl, err, orad, self.h_mags[0][sel], self.h_mags[1][sel])
+        )
+        mc = np.where(self.finite_c[sel], mc, np.nan)
+        zrad = M.leaf_successor_z_radius(p, rho, rhoh)
+        md = zy - zrad - dl - p.Lz * np.maximum(self.y_round[sel], self.yh_round[sel]) - M.arithmetic(zy, zrad, dl)
+        md = np.where(self.finite_d[sel], md, np.nan)
+        return mb, mc, md, zy, room, err
+
+
+SKIP = 4  # splits at most done at once without checking the halves in between
+
+
+def _halvings(p, rx, rxh, ru, kappa, margins) -> np.ndarray:
+    """How many times to halve a failing leaf before checking again: its radius terms R scale at best
+    with its half-widths, so a failing margin m needs R to shrink by -m, at least log2(R / (R + m))
+    halvings of every dimension. Leaves far from passing skip the checks of halves that would fail
+    anyway (only the work changes: every leaf that is kept is checked)."""
+    rho, rhoh = M.leaf_successor_radii(p, rx, rxh, ru, kappa)
+    radius = {
+        "b_domain": rho,
+        "c_output": M.successor_output_radius(p, rho, rhoh),
+        "d_relation": M.leaf_successor_z_radius(p, rho, rhoh),
+    }
+    need = np.zeros(len(rx))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for name, m in margins.items():
+            R = radius[name]
+            k = np.where(m < 0, -np.log2(np.clip(1 + m / R, 2.0**-SKIP, 1.0)), 0.0)
+            need = np.maximum(need, np.nan_to_num(k, nan=0.0))
+    return 1 + np.clip(np.ceil(need * HALVING_SPLITS) - 1, 0, SKIP - 1).astype(np.int64)
+
+
+HALVING_SPLITS = 3
+
+
+def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Refinement) -> None:
+    """Counts, minimum margins and worst rows of the final leaves ``fi``."""
+    n, ns = ref.n, ref.n + ref.nh
+    for name in margins:
+        margin, fail, vio = margins[name][fi], failed[name][fi], viol[name][fi]
+        violated = fail & vio
+        tally = st.tally(name)
+        tally.failed += int(fail.sum())
+        tally.violated += int(violated.sum())
+        key = rank_margin(margin)
+        tally.min_margin = min(tally.min_margin, float(np.min(key)))
+        for group, mask in (("violated", violated), ("inconclusive", fail & ~vio), ("tightest", None)):
+            sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
+            if len(sel) == 0:
+                continue
+            if len(sel) > 4 * WORST:
+                kth = np.partition(key[sel], WORST - 1)[WORST - 1]
+                sel = sel[key[sel] <= kth]
+            rows = []
+            for i in sel:
+                j = fi[i]
+                rows.append(
+                    {
+                        "key": (float(key[i]), tuple(int(v) for v in np.r_[lvl[j], li[j]]), int(depth[j])),
+                        "x": x[j].tolist(),
+                        "x_hat": xh[j].tolist(),
+                        "u_hat": uh[j].tolist(),
+                        "half_width": float(hw[j, :ns].max()),
+                        "input_half_width": float(hw[j, ns:].max()),
+                        "half_widths": hw[j].tolist(),
+                        "depth": int(depth[j]),
+                        "margin": float(margin[i]),
+                        "status": "violated" if violated[i] else ("inconclusive" if fail[i] else "pass"),
+                    }
+                )
+            tally.add_rows(group, rows)
+    del n
+
+
+__all__ = ["Refinement", "measure_split_weights", "out_test", "refine_block"]
