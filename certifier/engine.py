@@ -281,6 +281,14 @@ def run(
         f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "
         f"z's float64 evaluation within {p.z_error:.3g}"
     )
+    if p.refine is not None:
+        depth = p.refine.max_depth
+        cost["refine_max_depth"] = depth
+        cost["worst_case_leaves"] = cost["pairs_upper_bound"] * 2**depth
+        say(
+            f"adaptive cells: at most {cost['pairs_upper_bound']:,} root (cell, input) pairs, each split at most "
+            f"{depth} times: {cost['worst_case_leaves']:,} leaves in the worst case at the minimum size"
+        )
     out.crosscheck = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
     out.cost = cost
     out.covers = {

@@ -206,13 +206,13 @@ def refine_block(p, start: int, stop: int, chunk: int, collect: int = 0) -> Step
         st.tree.roots += len(ci)
         stack = [(np.zeros_like(leaf_idx), leaf_idx, np.ones(len(ci), dtype=bool))]
         while stack:
+            st.tree.peak_leaves = max(st.tree.peak_leaves, sum(len(s[0]) for s in stack))
             lvl, li, is_root = stack.pop()
             split = _check_leaves(p, ref, lvl, li, is_root, st, collect)
             if split is not None and len(split[0]):
                 l2, i2 = split
                 for s0 in range(0, len(l2), chunk):
                     stack.append((l2[s0 : s0 + chunk], i2[s0 : s0 + chunk], np.zeros(len(l2[s0 : s0 + chunk]), bool)))
-            st.tree.peak_leaves = max(st.tree.peak_leaves, sum(len(s[0]) for s in stack))
     return st
 
 
@@ -520,9 +520,14 @@ def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Re
             sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
             if len(sel) == 0:
                 continue
-            if len(sel) > 4 * WORST:
-                kth = np.partition(key[sel], WORST - 1)[WORST - 1]
-                sel = sel[key[sel] <= kth]
+            if len(sel) > WORST:  # the first WORST by (margin, levels, indices): the merge's own order
+                if len(sel) > 4 * WORST:
+                    kth = np.partition(key[sel], WORST - 1)[WORST - 1]
+                    sel = sel[key[sel] <= kth]
+                j = fi[sel]
+                cols = [li[j, d] for d in range(li.shape[1] - 1, -1, -1)]
+                cols += [lvl[j, d] for d in range(lvl.shape[1] - 1, -1, -1)]
+                sel = sel[np.lexsort([*cols, key[sel]])[:WORST]]
             rows = []
             for i in sel:
                 j = fi[i]

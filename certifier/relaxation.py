@@ -53,25 +53,37 @@ def linear_lower(net: Network, lo: np.ndarray, hi: np.ndarray, sign: float = 1.0
     """A rigorous lower bound of ``sign * net(v)[:, output]`` over each row's box [lo, hi] (shape (N,))."""
     if not supports(net):
         raise ValueError("the linear relaxation needs an affine/ReLU chain")
-    (out,) = blocked(lambda a, b: (_linear_lower(net, a, b, sign, output),), lo, hi)
+    (out,) = blocked(lambda a, b: (_linear_lower(net, _inputs(net, a, b), a, b, sign, output),), lo, hi)
     return out
 
 
 def linear_range(net: Network, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per output coordinate, rigorous lower and upper bounds over each row's box (shape (N, out_dim))."""
-    lows = [linear_lower(net, lo, hi, 1.0, j) for j in range(net.out_dim)]
-    highs = [-linear_lower(net, lo, hi, -1.0, j) for j in range(net.out_dim)]
-    return np.stack(lows, axis=1), np.stack(highs, axis=1)
+    if not supports(net):
+        raise ValueError("the linear relaxation needs an affine/ReLU chain")
+
+    def both(a, b):
+        ins = _inputs(net, a, b)  # one forward pass for every output and both signs
+        lows = [_linear_lower(net, ins, a, b, 1.0, j) for j in range(net.out_dim)]
+        highs = [-_linear_lower(net, ins, a, b, -1.0, j) for j in range(net.out_dim)]
+        return np.stack(lows, axis=1), np.stack(highs, axis=1)
+
+    return blocked(both, lo, hi)
 
 
-def _linear_lower(net: Network, lo: np.ndarray, hi: np.ndarray, sign: float, output: int) -> np.ndarray:
-    layers, clamps = _split_tail(net)
-    # Forward: the interval of every layer's input (IBP, outward-rounded, exact values enclosed).
+def _inputs(net: Network, lo: np.ndarray, hi: np.ndarray) -> list:
+    """The interval of every layer's input before the trailing clamps (IBP: exact values enclosed)."""
+    layers, _ = _split_tail(net)
     ins = []
     a, b = lo, hi
     for layer in layers:
         ins.append((a, b))
         a, b = layer.interval(a, b)
+    return ins
+
+
+def _linear_lower(net: Network, ins: list, lo: np.ndarray, hi: np.ndarray, sign: float, output: int) -> np.ndarray:
+    layers, clamps = _split_tail(net)
     n = lo.shape[0]
     lam = np.zeros((n, net.out_dim))
     lam[:, output] = float(sign)

@@ -249,6 +249,20 @@ def summary_lines(report: dict) -> list[str]:
             ", ".join(f"{k}={v:,}" for k, v in c["counts"].items() if isinstance(v, int) and v) if c["counts"] else ""
         )
         lines.append(f"{mark} {c['name']} {c['title']}" + (f"  [{counts}]" if counts else ""))
+        tree = c.get("details", {}).get("refinement")
+        if tree and tree.get("roots") is not None:
+            depth = ", ".join(f"{d}: {n:,}" for d, n in tree["depth"].items())
+            wins = "; ".join(
+                f"{m} " + ", ".join(f"{b} {n:,}" for b, n in w.items() if n)
+                for m, w in tree["wins"].items()
+                if any(w.values())
+            )
+            lines.append(
+                f"     refinement: {tree['roots']:,} root pairs, {tree['leaves']:,} leaves (by depth {{{depth}}}), "
+                f"{tree['split']:,} splits, smallest leaf half-widths {[float(f'{h:.4g}') for h in tree['smallest_leaf_half_widths']]}"
+            )
+            if wins:
+                lines.append(f"     decided by: {wins}")
         for r in c["reasons"]:
             lines.append(f"     - {r}")
         if c["status"] == "fail":

@@ -161,7 +161,9 @@ def c3_json(path) -> dict:
 
 @pytest.mark.parametrize("args", [["--chunk-size", "700"], ["--chunk-size", "5000", "--workers", "2"]])
 def test_adaptive_report_is_the_same_for_every_chunk_size_and_worker_count(tmp_path, args):
-    paths = build_linear(tmp_path, grid=dict(state_step=0.06, input_step=0.06, min_state_step=0.015, min_input_step=0.015))
+    paths = build_linear(
+        tmp_path, grid=dict(state_step=0.06, input_step=0.06, min_state_step=0.015, min_input_step=0.015)
+    )
     ref_json, other = tmp_path / "a.json", tmp_path / "b.json"
     r1 = CliRunner().invoke(main, [*map(str, paths), "--workers", "1", "--json", str(ref_json)])
     r2 = CliRunner().invoke(main, [*map(str, paths), *args, "--json", str(other)])

@@ -1,6 +1,11 @@
 """Mutation tests: drop any radius, margin or rounding term (or delta) from certifier/margins.py and a
 planted certificate that only that term catches passes wrongly. Each certificate below FAILs with the
-real certifier. Every public term of certifier.margins is listed (a test checks the list is complete)."""
+real certifier. Every public term of certifier.margins is listed (a test checks the list is complete).
+
+``CASES`` test the uniform grid's terms (``--refine off``); ``ADAPTIVE`` the per-leaf terms and the
+interval path of ``--refine on`` (spec v1.2): there, several of the uniform planted certificates pass,
+rightly (they are true, only unprovable with Lipschitz radii on that grid; the interval bounds prove
+them), so coarser grids are planted."""
 
 from __future__ import annotations
 
@@ -68,7 +73,7 @@ CASES = {
     "delta": ("delta", lambda p: 0.0, dict(delta=0.02), "C3"),
     "C0 output slack": (
         "output_slack",
-        lambda t, s, r, rho: 0.0,
+        lambda t, s, r, rho, r_hat=None: 0.0,
         dict(grid=dict(state_step=0.2, input_step=0.2)),
         "C0",
     ),
@@ -89,8 +94,8 @@ CASES = {
 }
 
 
-def status(paths, check):
-    out = run(load(*paths), Options(workers=1))
+def status(paths, check, refine: bool = False):
+    out = run(load(*paths), Options(workers=1, refine=refine))
     return next(c.passed for c in out.checks if c.name == check), out.passed
 
 
@@ -124,6 +129,96 @@ def make():
 """
 
 
+LEAF = {name: getattr(M, name) for name in ("leaf_successor_radii",)}
+
+
+def leaf_without(which: str):
+    def weak(p, rx, rxh, ru, kappa):
+        rho, rhoh = LEAF["leaf_successor_radii"](p, rx, rxh, ru, kappa)
+        if which == "L_x r_x":
+            return rho - p.target.lipschitz.x * rx, rhoh
+        if which == "L_u kappa":
+            return p.target.lipschitz.x * rx, rhoh
+        return rho, p.source.lipschitz.x * rxh  # without L_uh rho_u
+
+    return weak
+
+
+def _point_box(v, rho, rhoh, y_round, yh_round, n):
+    return v, v
+
+
+D_ONLY = dict(grid=dict(state_step=0.05, input_step=0.05), epsilon=0.3)  # fails (d) and nothing else
+
+ADAPTIVE = {
+    "L_x r_x": ("leaf_successor_radii", leaf_without("L_x r_x"), dict(grid=dict(state_step=0.05, input_step=0.02))),
+    "L_u kappa": ("leaf_successor_radii", leaf_without("L_u kappa"), dict(grid=dict(state_step=0.05, input_step=0.2))),
+    "L_uh rho_u": ("leaf_successor_radii", leaf_without("L_uh rho_u"), dict(epsilon=0.0485)),
+    "out test L_z max(r_x, r_xh)": (
+        "leaf_out_radius",
+        lambda p, rx, rxh: 0.0 * rx,
+        dict(slab=0.0, grid=dict(initial_step=0.004), witness_points=SLAB_WITNESSES_FINE),
+    ),
+    "(d) Lipschitz radius": ("leaf_successor_z_radius", lambda p, a, b: 0.0 * a, D_ONLY),
+    "(d) interval box B(y, rho + c(y)) x B(yh, rho_hat + c(yh))": ("successor_box", _point_box, D_ONLY),
+    "delta": ("delta", lambda p: 0.0, dict(delta=0.04)),
+    "K's float32 deployment bound": ("k_rounding", lambda p: 0.0, dict(k_offset=2.0**20)),
+    "K's float32 bound on its interval range": (
+        "leaf_kappa_interval",
+        lambda p, k, lo, hi: np.max(np.maximum(hi - k, k - lo), axis=1),
+        dict(k_offset=2.0**20),
+    ),
+    "z's float64 evaluation bound": ("z_rounding", lambda p: 0.0, dict(z_offset=2.0**44)),
+}
+
+
+@pytest.mark.parametrize("term", list(ADAPTIVE))
+def test_dropping_a_leaf_term_lets_a_planted_bug_through(tmp_path, monkeypatch, term):
+    """The same, with --refine on: the per-leaf radii and the interval path."""
+    fn, weak, planted = ADAPTIVE[term]
+    paths = build_linear(tmp_path, **planted)
+    assert status(paths, "C3", refine=True) == (False, False), f"the planted certificate for {term} must fail"
+    monkeypatch.setattr(M, fn, weak)
+    assert status(paths, "C3", refine=True)[0] is True, f"without {term} the certifier should (wrongly) pass C3"
+
+
+def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path):
+    """Every uniform planted certificate is run with --refine on too: those that are false somewhere
+    (the slab, the float32 K, the float64 z, the output and exemption radii, C0, C2) still fail; the
+    ones the interval bounds prove are true (checked by dense sampling in ``test_true_planted...``)."""
+    proven = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
+    for term, (_fn, _weak, planted, check) in CASES.items():
+        d = tmp_path / term.replace(" ", "_").replace("/", "_")
+        paths = build_linear(d, **(_narrow_boxes() if planted == "narrow" else planted))
+        passed = status(paths, check, refine=True)[1]
+        assert passed is (term in proven), term
+
+
+def test_true_planted_certificates_hold_on_dense_samples():
+    """The planted certificates that --refine on proves hold on 2 million sampled related pairs and
+    inputs: the exact relation is invariant and the outputs stay close (max error ~1e-15)."""
+    import cases
+    from cases.linear import reference_networks
+    from cases.system import closed_loop_step
+
+    pair = cases.load("linear")
+    t, s = pair.target, pair.source
+    for eps, bugs in ((0.061, dict(clamp_to=2.54)), (0.1, {})):
+        z, k = reference_networks(**bugs)
+        rng = np.random.default_rng(0)
+        n = 2_000_000
+        xh = rng.uniform(-1, 1, (n, 1))
+        x = np.c_[xh[:, 0] + rng.uniform(-eps, eps, n), rng.uniform(-1, 1, n)]
+        ok = (np.abs(x[:, 0]) <= 1.2) & (z.forward(np.c_[x, xh])[:, 0] >= 0)
+        x, xh = x[ok], xh[ok]
+        uh = rng.uniform(-0.5, 0.5, (len(x), 1))
+        _, y, yh = closed_loop_step(t, s, lambda a, b, c: k.forward(np.c_[a, b, c]), x, xh, uh)
+        live = np.all(np.abs(yh) <= 1, axis=1)
+        assert np.max(np.abs(y[live, 0] - yh[live, 0])) <= eps
+        assert np.min(z.forward(np.c_[y, yh])[live, 0]) >= 0
+        assert np.all((y[live] >= t.states.low) & (y[live] <= t.states.high))
+
+
 def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypatch):
     """Outputs of magnitude 1e11 round in steps of 1.5e-5 in float64: with only 1.5e-3 of (c) margin
     left, the allowance for the case's own float64 rounding (64 ulps of 1e11, twice) fails it."""
@@ -139,16 +234,21 @@ def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypa
     paths = write_certificate(
         tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02)
     )
-    assert status(paths, "C3") == (False, False)
+    for refine in (False, True):
+        assert status(paths, "C3", refine) == (False, False)
     monkeypatch.setattr(M, "case_rounding", lambda *a: np.zeros(len(a[0])))
     assert status(paths, "C3")[0] is True
+    assert status(paths, "C3", True)[0] is True
 
 
 def test_every_margin_term_has_a_mutation_test():
     """Each public function of certifier.margins that a check calls is removed by some test above."""
     import inspect
 
-    covered = {fn for fn, *_ in CASES.values()} | {"case_rounding", "arithmetic"}
+    covered = {fn for fn, *_ in CASES.values()} | {fn for fn, *_ in ADAPTIVE.values()}
+    # arithmetic: unit level below; case_rounding: above; leaf_kappa_lipschitz: test_refine's spike
+    # (K's range from intervals alone); leaf_keep_window: a leaf's own T test, in test_refine.
+    covered |= {"case_rounding", "arithmetic", "leaf_kappa_lipschitz", "leaf_keep_window"}
     terms = {
         n for n, f in inspect.getmembers(M, inspect.isfunction) if f.__module__ == M.__name__ and not n.startswith("_")
     }

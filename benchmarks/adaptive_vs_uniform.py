@@ -1,0 +1,115 @@
+"""Adaptive cells against the uniform grid at the same finest cell (issue 9), in one run.
+
+For each shipped certificate and an epsilon sweep over the demo networks, the manifest is rewritten
+with root steps and minimum steps (the finest leaf the refinement may reach), split weights are
+measured as nsr-train measures them, and three runs are timed on all cores:
+
+* uniform: ``--refine off`` on a grid whose step is the minimum step (skipped above --uniform-max
+  pairs: the cover's upper bound is printed instead);
+* adaptive with interval bounds (``--bounds interval``) and with the linear escalation (the default).
+
+It prints one row per configuration (pairs or evaluations, wall seconds, verdict) and, last,
+``demo: uniform N pairs, adaptive M evaluations, ratio R`` for the shipped demo at its epsilon.
+
+    python benchmarks/adaptive_vs_uniform.py [--uniform-max 60000000] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from certifier.bounds import lipschitz_bounds  # noqa: E402
+from certifier.engine import Options, cost_of, plan, run  # noqa: E402
+from certifier.load import load  # noqa: E402
+from certifier.refine import measure_split_weights  # noqa: E402
+from formats.files import write_json_atomic  # noqa: E402
+from formats.versions import MANIFEST_VERSION  # noqa: E402
+
+# (label, example folder, epsilon, root step, minimum step)
+CONFIGS = [
+    ("linear", "linear", None, 0.06, 0.02),
+    ("demo", "demo", None, 0.04, 0.01),
+    ("demo eps=0.03", "demo", 0.03, 0.02, 0.005),
+    ("demo eps=0.02", "demo", 0.02, 0.02, 0.0025),
+]
+
+
+def manifest_for(folder: Path, out: Path, eps, step: float, fine: float | None) -> Path:
+    """The example's manifest with epsilon, root steps (and minimum steps, weights) replaced."""
+    doc = json.loads((folder / "manifest.json").read_text())
+    doc["format_version"] = MANIFEST_VERSION
+    if eps is not None:
+        doc["epsilon"] = eps
+    doc["grid"].update(state_step=step, input_step=step)
+    for key in ("min_state_step", "min_input_step", "split_weights"):
+        doc["grid"].pop(key, None)
+    if fine is not None:
+        doc["grid"].update(min_state_step=fine, min_input_step=fine)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out, doc)
+    if fine is not None:
+        loaded = load(folder / "model.onnx", out)
+        p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
+        doc["grid"]["split_weights"] = [float(f"{w:.6g}") for w in measure_split_weights(p)]
+        write_json_atomic(out, doc)
+    return out
+
+
+def timed(model: Path, manifest: Path, **opts) -> tuple[dict, float, str]:
+    loaded = load(model, manifest)
+    t = time.perf_counter()
+    out = run(loaded, Options(workers=os.cpu_count() or 1, max_pairs=10**12, **opts))
+    wall = time.perf_counter() - t
+    c3 = next(c for c in out.checks if c.name == "C3")
+    return c3.counts, wall, "PASS" if out.passed else "FAIL"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--uniform-max", type=int, default=60_000_000, help="run uniform only up to this many pairs")
+    ap.add_argument("--quick", action="store_true", help="only the shipped demo (the last line)")
+    args = ap.parse_args()
+    configs = [c for c in CONFIGS if c[0] == "demo"] if args.quick else CONFIGS
+    tmp = Path(tempfile.mkdtemp(prefix="nsr-bench-"))
+    print(f"cores: {os.cpu_count()}; uniform runs up to {args.uniform_max:,} pairs")
+    print("| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict | adaptive, + linear: evaluations | s | verdict | ratio |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    last = None
+    for label, name, eps, step, fine in configs:
+        folder = ROOT / "examples" / name
+        model = folder / "model.onnx"
+        uni = manifest_for(folder, tmp / label / "uniform.json", eps, fine, None)
+        ada = manifest_for(folder, tmp / label / "adaptive.json", eps, step, fine)
+        bound = cost_of(load(model, uni))["pairs_upper_bound"]
+        if bound <= args.uniform_max:
+            counts, wall_u, verdict_u = timed(model, uni, refine=False)
+            n_u, uni_cells = counts["evaluations"], f"{counts['evaluations']:,}"
+        else:
+            n_u, wall_u, verdict_u = None, None, "not run"
+            uni_cells = f"<= {bound:,}"
+        ci, wall_i, verdict_i = timed(model, ada, bounds="interval")
+        cl, wall_l, verdict_l = timed(model, ada, bounds="linear")
+        ratio = f"{n_u / cl['evaluations']:.1f}" if n_u else "-"
+        wu = "-" if wall_u is None else f"{wall_u:.1f}"
+        print(
+            f"| {label} | {fine} (roots {step}) | {uni_cells} | {wu} | {verdict_u} | {ci['evaluations']:,} | "
+            f"{wall_i:.1f} | {verdict_i} | {cl['evaluations']:,} | {wall_l:.1f} | {verdict_l} | {ratio} |",
+            flush=True,
+        )
+        if label == "demo":
+            last = (n_u, cl["evaluations"])
+    if last and last[0]:
+        print(f"demo: uniform {last[0]:,} pairs, adaptive {last[1]:,} evaluations, ratio {last[0] / last[1]:.1f}")
+
+
+if __name__ == "__main__":
+    main()
