@@ -11,7 +11,7 @@ measured as nsr-train measures them, and three runs are timed on all cores:
 It prints one row per configuration (pairs or evaluations, wall seconds, verdict) and, last,
 ``demo: uniform N pairs, adaptive M evaluations, ratio R`` for the shipped demo at its epsilon.
 
-    python benchmarks/adaptive_vs_uniform.py [--uniform-max 60000000] [--quick]
+    python benchmarks/adaptive_vs_uniform.py [--uniform-max 500000000] [--quick]
 """
 
 from __future__ import annotations
@@ -75,13 +75,15 @@ def timed(model: Path, manifest: Path, **opts) -> tuple[dict, float, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--uniform-max", type=int, default=60_000_000, help="run uniform only up to this many pairs")
+    ap.add_argument("--uniform-max", type=int, default=500_000_000, help="run uniform only up to this many pairs")
     ap.add_argument("--quick", action="store_true", help="only the shipped demo (the last line)")
     args = ap.parse_args()
     configs = [c for c in CONFIGS if c[0] == "demo"] if args.quick else CONFIGS
     tmp = Path(tempfile.mkdtemp(prefix="nsr-bench-"))
     print(f"cores: {os.cpu_count()}; uniform runs up to {args.uniform_max:,} pairs")
-    print("| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict | adaptive, + linear: evaluations | s | verdict | ratio |")
+    print(
+        "| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict | adaptive, + linear: evaluations | s | verdict | ratio |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     last = None
     for label, name, eps, step, fine in configs:

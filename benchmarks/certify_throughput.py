@@ -61,7 +61,7 @@ def bench(name: str, folder: Path, chunk: int, repeat: int) -> dict:
     for workers in (1, os.cpu_count() or 1):
         best = 1e9
         for _ in range(repeat):
-            out = run(loaded, Options(workers=workers, chunk_size=chunk, parallel_min_seconds=0.0))
+            out = run(loaded, Options(workers=workers, chunk_size=chunk, parallel_min_seconds=0.0, refine=False))
             c3 = next(c for c in out.checks if c.name == "C3")
             best = min(best, out.elapsed)
         res[f"pairs_per_s_w{workers}"] = c3.counts["pairs"] / best
@@ -105,13 +105,13 @@ def backends(folder: Path, name: str, chunk: int) -> None:
     loaded = load(folder / "model.onnx", folder / "manifest.json")
     rows = []
     t = time.perf_counter()
-    out = run(loaded, Options(workers=workers, chunk_size=chunk))
+    out = run(loaded, Options(workers=workers, chunk_size=chunk, refine=False))
     rows.append(("local pool", out, time.perf_counter() - t))
     with distributed.LocalCluster(
         n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0", silence_logs=40
     ) as cluster:
         t = time.perf_counter()
-        out = run(loaded, Options(chunk_size=chunk, cluster=cluster.scheduler_address))
+        out = run(loaded, Options(chunk_size=chunk, cluster=cluster.scheduler_address, refine=False))
         rows.append(("Dask LocalCluster", out, time.perf_counter() - t))
     print(f"backends on one machine ({name}, {workers} workers each, chunk {chunk}):")
     print("| backend | pairs | verdict | wall s (whole run) | end-to-end pairs/s |")

@@ -347,6 +347,8 @@ def best_witnesses(p: Problem, c: np.ndarray, wper: int, hw: np.ndarray | None =
         z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
         err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
         mz = z - zr - dl - M.arithmetic(z, zr, dl)
+        if p.refine is not None:  # spec v1.2: the tighter of L_z r' and z's interval / linear bound
+            mz = _initial_z_bounds(p, Wc, c, z, mz)
         mh = (
             p.eps
             - dl
@@ -366,6 +368,31 @@ def best_witnesses(p: Problem, c: np.ndarray, wper: int, hw: np.ndarray | None =
         centre_ok |= np.any(~bad & (z >= 0) & (err <= p.eps), axis=1)
         exact |= np.any(~bad & (mz > 0) & (mh == 0), axis=1)
     return best, best_w, centre_ok, exact, nonfinite
+
+
+def _initial_z_bounds(p: Problem, W: np.ndarray, c: np.ndarray, z: np.ndarray, mz: np.ndarray) -> np.ndarray:
+    """C2's z margin per (initial cell, witness) where L_z r' does not decide: the lower bound of the
+    exact z over {x0} x B(c_k, r'_k) by intervals, then by the linear relaxation (rounded outward, so
+    no z rounding term), minus delta and the arithmetic allowance."""
+    from certifier.relaxation import interval_bounds, linear_lower, supports
+
+    dl = M.delta(p)
+    ci, wi = np.nonzero(~(mz > 0) & np.isfinite(z))
+    if not len(ci):
+        return mz
+    x0 = W[wi]
+    lo = np.concatenate([x0, np.nextafter(c[ci] - p.r0, -np.inf)], axis=1)
+    hi = np.concatenate([x0, np.nextafter(c[ci] + p.r0, np.inf)], axis=1)
+    zlo, _ = interval_bounds(p.z, lo, hi)
+    better = zlo[:, 0] - dl - M.arithmetic(zlo[:, 0], dl)
+    if p.refine.linear and supports(p.z):
+        rest = np.nonzero(~(better > 0))[0]
+        if len(rest):
+            lin = linear_lower(p.z, lo[rest], hi[rest], 1.0)
+            better[rest] = np.fmax(better[rest], lin - dl - M.arithmetic(lin, dl))
+    out = mz.copy()
+    out[ci, wi] = np.fmax(mz[ci, wi], better)
+    return out
 
 
 def check_c2(p: Problem, chunk: int) -> CheckResult:

@@ -35,9 +35,7 @@ def build(out_dir: str | Path) -> tuple[Path, Path]:
     doc = json.loads((src / "manifest.json").read_text())
     doc["format_version"] = MANIFEST_VERSION
     doc["epsilon"] = EPSILON
-    doc["grid"].update(
-        state_step=ROOT_STEP, input_step=ROOT_STEP, min_state_step=MIN_STEP, min_input_step=MIN_STEP
-    )
+    doc["grid"].update(state_step=ROOT_STEP, input_step=ROOT_STEP, min_state_step=MIN_STEP, min_input_step=MIN_STEP)
     doc["grid"].pop("split_weights", None)
     case = doc["pair"]["case"]
     if case.endswith(".py") or ".py:" in case:  # keep a path reference pointing at the same file

@@ -201,3 +201,38 @@ def test_manifest_refinement_fields_are_validated(tmp_path):
         with pytest.raises(FormatError, match=re.escape(words)) as err:
             read_manifest(manifest)
         assert f"grid.{field}" in str(err.value)
+
+
+def test_c2_interval_bound_covers_the_whole_initial_cell(tmp_path, monkeypatch):
+    """z = 0.7 - relu(q) - relu(-q) - 1.5 tent(xh; b, 1e-3) with b inside an initial cell but away from its
+    centre: z < 0 there for every witness, so claim 1 is false and C2 must fail with refinement on (the
+    Lipschitz margin fails on the tent's slope; the interval bound over {x0} x cell sees the dip). An
+    interval bound over the centre alone would (wrongly) pass it."""
+    import cases
+    import certifier.checks as C
+    from cases.linear import reference_networks
+    from formats.certificate import write_certificate
+    from formats.manifest import Grid
+
+    pair = cases.load("linear")
+    _, k = reference_networks()
+    b, w, a = -0.5 + 0.02 * 7 + 0.004, 1e-3, 1.5  # in the 8th initial cell of width 0.02, off its centre
+    W1 = np.array([[0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
+    b1 = np.array([0, 0, -b + w, -b, -b - w])
+    W2 = np.array([[-1.0, -1.0, -a / w, 2 * a / w, -a / w]])
+    z = mlp([(W1, b1), (W2, np.array([0.7]))], ("x", "x_hat"))
+    paths = write_certificate(tmp_path, pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02))
+    out = run(load(*paths), Options(workers=1))
+    c2 = next(c for c in out.checks if c.name == "C2")
+    assert c2.passed is False and c2.counts["failed"] >= 1
+
+    real = C._initial_z_bounds
+
+    def centre_only(p, W, c, zz, mz):
+        import dataclasses
+
+        return real(dataclasses.replace(p, r0=0.0), W, c, zz, mz)
+
+    monkeypatch.setattr(C, "_initial_z_bounds", centre_only)
+    out = run(load(*paths), Options(workers=1))
+    assert next(c for c in out.checks if c.name == "C2").passed is True

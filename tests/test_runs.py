@@ -172,7 +172,7 @@ def test_a_key_given_twice_is_refused(tmp_path):
 def test_a_forged_checkpoint_line_is_not_believed(tmp_path):
     """A resumed PASS relies on the checkpoint's lines: one edited to clear its failures does not
     verify (HMAC under this user's key), so its block is computed again and the verdict stays FAIL."""
-    model, manifest = build_linear(tmp_path, grid=dict(state_step=0.03, input_step=0.02))
+    model, manifest = build_linear(tmp_path, k_gain=0.6)
     ckpt, report = tmp_path / "run.ckpt", tmp_path / "r.json"
     args = [
         str(model),

@@ -212,7 +212,7 @@ def test_true_planted_certificates_hold_on_dense_samples():
         ok = (np.abs(x[:, 0]) <= 1.2) & (z.forward(np.c_[x, xh])[:, 0] >= 0)
         x, xh = x[ok], xh[ok]
         uh = rng.uniform(-0.5, 0.5, (len(x), 1))
-        _, y, yh = closed_loop_step(t, s, lambda a, b, c: k.forward(np.c_[a, b, c]), x, xh, uh)
+        _, y, yh = closed_loop_step(t, s, lambda a, b, c, k=k: k.forward(np.c_[a, b, c]), x, xh, uh)
         live = np.all(np.abs(yh) <= 1, axis=1)
         assert np.max(np.abs(y[live, 0] - yh[live, 0])) <= eps
         assert np.min(z.forward(np.c_[y, yh])[live, 0]) >= 0

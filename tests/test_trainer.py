@@ -132,6 +132,26 @@ def test_demo_trains_to_a_certificate_nsr_certify_accepts(tmp_path):
     assert "verdict: PASS" in out.output
 
 
+def test_adaptive_training_writes_the_minimum_steps_and_weights(tmp_path):
+    """nsr-train --min-state-step/--min-input-step: the rounds use the certifier's adaptive engine, the
+    manifest gets grid.min_* and measured split weights, and nsr-certify (adaptive) accepts it."""
+    import json
+
+    from click.testing import CliRunner
+
+    from certifier.cli import main as certify
+    from trainer.cli import main as train_cli
+
+    args = ["--out", str(tmp_path), "--seed", "0", "--max-minutes", "5", "--state-step", "0.02", "--input-step", "0.02"]
+    res = CliRunner().invoke(train_cli, [*args, "--min-state-step", "0.01", "--min-input-step", "0.01"])
+    assert res.exit_code == 0, res.output
+    grid = json.loads((tmp_path / "manifest.json").read_text())["grid"]
+    assert grid["min_state_step"] == 0.01 and grid["min_input_step"] == 0.01
+    assert len(grid["split_weights"]) == 4 and all(w > 0 for w in grid["split_weights"])
+    out = CliRunner().invoke(certify, [str(tmp_path / "model.onnx"), str(tmp_path / "manifest.json")])
+    assert out.exit_code == 0 and "refinement:" in out.output, out.output
+
+
 def test_bad_case_and_bad_config(tmp_path):
     from click.testing import CliRunner
 
