@@ -610,6 +610,7 @@ def c3_result(merged: StepResult, refine: Refinement | None = None) -> CheckResu
     res.counts = merged.counts()
     if refine is not None:
         tree = merged.tree.to_json() if merged.tree is not None else {}
+        tree.pop("peak_leaves", None)  # how it ran (depends on the chunk size): in the report's meta
         levels = np.asarray(merged.tree.max_levels if merged.tree and merged.tree.max_levels else [0] * refine.dims)
         res.details["refinement"] = {
             "root_steps": refine.steps.tolist(),

@@ -175,6 +175,8 @@ def checkpoint_for(loaded: Loaded, opts: Options, blocks: int) -> Checkpoint | N
         "code": own_fingerprint(),
         "chunk_size": opts.chunk_size,
         "blocks": blocks,
+        "refine": opts.refine,
+        "bounds": opts.bounds,
     }
     return Checkpoint(opts.checkpoint, key)
 
@@ -327,5 +329,7 @@ def run(
         if ckpt:
             ckpt.close()
     out.checks.append(c3_result(merged, p.refine))
+    if merged.tree is not None:  # memory held at once: depends on the chunk size, so meta only
+        out.backend["peak_leaves"] = merged.tree.peak_leaves
     out.elapsed = time.perf_counter() - t0
     return out

@@ -169,8 +169,6 @@ def test_adaptive_report_is_the_same_for_every_chunk_size_and_worker_count(tmp_p
     r2 = CliRunner().invoke(main, [*map(str, paths), *args, "--json", str(other)])
     assert r1.exit_code == r2.exit_code == 0, r1.output + r2.output
     a, b = c3_json(ref_json), c3_json(other)
-    a["details"]["refinement"].pop("peak_leaves")  # memory held depends on the chunk size, by design
-    b["details"]["refinement"].pop("peak_leaves")
     assert a == b
 
 
