@@ -169,6 +169,18 @@ ADAPTIVE = {
         dict(k_offset=2.0**20),
     ),
     "z's float64 evaluation bound": ("z_rounding", lambda p: 0.0, dict(z_offset=2.0**44)),
+    # Children whose centre is outside eps but which meet T: the real window keeps them (and they fail
+    # at the minimum size); a window without the radii drops them. (This certificate samples true, max
+    # error 0.025, but is unprovable at this size: dropping leaves that meet T is unsound in general.)
+    "a leaf's T window L_h r_x + L_hh r_xh": (
+        "leaf_keep_window",
+        lambda p, rx, rxh: p.eps + 0.0 * rx,
+        dict(
+            epsilon=0.07,
+            clamp_to=2.4,
+            grid=dict(state_step=0.04, input_step=0.02, min_state_step=0.02, min_input_step=0.02),
+        ),
+    ),
 }
 
 
@@ -247,8 +259,9 @@ def test_every_margin_term_has_a_mutation_test():
 
     covered = {fn for fn, *_ in CASES.values()} | {fn for fn, *_ in ADAPTIVE.values()}
     # arithmetic: unit level below; case_rounding: above; leaf_kappa_lipschitz: test_refine's spike
-    # (K's range from intervals alone); leaf_keep_window: a leaf's own T test, in test_refine.
-    covered |= {"case_rounding", "arithmetic", "leaf_kappa_lipschitz", "leaf_keep_window"}
+    # replaces it to show the interval range alone decides there (no planted certificate found that
+    # only its Lipschitz form catches: the interval range is never looser on these linear networks).
+    covered |= {"case_rounding", "arithmetic", "leaf_kappa_lipschitz"}
     terms = {
         n for n, f in inspect.getmembers(M, inspect.isfunction) if f.__module__ == M.__name__ and not n.startswith("_")
     }
