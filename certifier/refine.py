@@ -5,15 +5,17 @@ interval [low_d + i_d w_d, low_d + (i_d + 1) w_d] with w_d = root_step_d / 2**k_
 dimension, so the leaves of a root always tile it exactly, whatever was split (docs/certificate-spec.md,
 "Adaptive cells"). Each leaf is checked on its own with the better of two sound bounds per margin
 (``certifier.margins``): Lipschitz radii per subsystem, or interval bounds (IBP) of the networks over the
-leaf's box, and for z a linear relaxation (``certifier.relaxation``) where those two fail.
+leaf's box, and for z and K a linear relaxation (``certifier.relaxation``) where those two fail.
 
 Outcome of a leaf: dropped (misses T), out (no point in R), exempt (the source has left Xh), passed,
 failed (violated at its centre, non-finite, or inconclusive at the minimum size) or split (inconclusive
-with room to split: its two children are checked instead). The split dimension is the splittable one with
-the largest ``weight_d * w_d`` (the manifest's ``grid.split_weights``; ties: the lowest d), a function of
-the leaf alone, so the tree, and with it every count and margin, is the same for any chunk size, worker
+with room to split: its children are checked instead). The split dimension is, in each group (x, x_hat,
+u_hat), the widest one with room, scored by the group's largest ``grid.split_weights`` entry times its
+width (ties: the lowest d); a leaf far from passing is halved up to 4 times at once (``_halvings``). Both
+are functions of the leaf alone, so the tree, and with it every count and margin, is the same for any chunk size, worker
 count or order of processing. Each root is refined depth-first in batches of at most ``chunk`` leaves:
-memory is bounded by ``chunk * (depth + 2)`` leaves, the depth by the manifest's minimum steps.
+memory is bounded by ``chunk * (16 depth + 2)`` leaves (a batch halved up to 4 times at once), the depth by
+the manifest's minimum steps.
 """
 
 from __future__ import annotations
