@@ -72,10 +72,6 @@ class Refinement:
     def max_depth(self) -> int:
         return int(self.max_level.sum())
 
-    @property
-    def splits(self) -> bool:
-        return bool(self.max_level.any())
-
     def finest_half_widths(self) -> np.ndarray:
         return self.half_widths(self.max_level[None, :])[0]
 
@@ -482,6 +478,7 @@ class _Pair:
 
 
 SKIP = 4  # splits at most done at once without checking the halves in between
+SPLITS_PER_HALVING = 3  # single-dimension splits counted per predicted halving of every dimension
 
 
 def _halvings(p, rx, rxh, ru, kappa, margins) -> np.ndarray:
@@ -501,15 +498,12 @@ def _halvings(p, rx, rxh, ru, kappa, margins) -> np.ndarray:
             R = radius[name]
             k = np.where(m < 0, -np.log2(np.clip(1 + m / R, 2.0**-SKIP, 1.0)), 0.0)
             need = np.maximum(need, np.nan_to_num(k, nan=0.0))
-    return 1 + np.clip(np.ceil(need * HALVING_SPLITS) - 1, 0, SKIP - 1).astype(np.int64)
-
-
-HALVING_SPLITS = 3
+    return 1 + np.clip(np.ceil(need * SPLITS_PER_HALVING) - 1, 0, SKIP - 1).astype(np.int64)
 
 
 def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Refinement) -> None:
     """Counts, minimum margins and worst rows of the final leaves ``fi``."""
-    n, ns = ref.n, ref.n + ref.nh
+    ns = ref.n + ref.nh
     for name in margins:
         margin, fail, vio = margins[name][fi], failed[name][fi], viol[name][fi]
         violated = fail & vio
@@ -548,7 +542,6 @@ def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Re
                     }
                 )
             tally.add_rows(group, rows)
-    del n
 
 
 __all__ = ["Refinement", "measure_split_weights", "out_test", "refine_block"]
