@@ -132,6 +132,13 @@ def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, linear: bool = Tr
     )
 
 
+def block_cells(p: Problem, chunk: int) -> int:
+    """T-cover cells per block: ``chunk`` on the uniform grid (each cell costs one row per input cell,
+    batched inside the block); with refinement, about ``chunk`` root pairs (a root costs a whole tree,
+    and blocks are what workers share). Results do not depend on it (blocks add up order-free)."""
+    return chunk if p.refine is None else max(1, chunk // max(1, len(p.ucentres)))
+
+
 def refuse_if_too_expensive(cost: dict, opts: Options) -> None:
     too_big = [
         f"{cost['pairs_upper_bound']:,} (cell, input) pairs" if cost["pairs_upper_bound"] > opts.max_pairs else "",
@@ -300,7 +307,7 @@ def run(
         "witnesses": len(p.witnesses),
     }
 
-    blocks = p.tcover.blocks(opts.chunk_size)
+    blocks = p.tcover.blocks(block_cells(p, opts.chunk_size))
     ckpt = checkpoint_for(loaded, opts, len(blocks))
     done = ckpt.open() if ckpt else {}
     if ckpt:
