@@ -2,8 +2,9 @@
 with adaptive cells. No training: the same model.onnx, a manifest with root steps 0.02, minimum steps
 0.0025 and split weights measured by ``certifier.refine.measure_split_weights`` (as nsr-train does).
 
-The uniform grid cannot certify this pair (issue 9: it fails at 29 M, 205 M and 425 M pairs); the
-adaptive check passes in about a minute on 2 cores (``.ci/run`` gates it).
+The adaptive check passes with about 2.7 M evaluations in about 25 s on 2 cores (``.ci/run`` gates it);
+the uniform root grid fails, and the uniform grid at the minimum step passes only with 467 M pairs, above
+the default --max-pairs (README "Figures").
 
 python examples/build_demo_adaptive.py [OUT_DIR]
 """
