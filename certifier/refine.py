@@ -299,26 +299,24 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     any_viol = viol["b_domain"] | viol["c_output"] | viol["d_relation"]
     retry = np.nonzero(~((mb >= 0) & (mc >= 0) & (md > 0)) & ~any_viol)[0]
     kwin = np.zeros(len(kappa), np.int8)  # which bound gave kappa: 0 Lipschitz, 1 interval, 2 linear
-    if len(retry):
-        klo, khi = interval_bounds(p.k, *_outward(c[retry], hw[retry]))
-        kap = np.fmin(kappa[retry], M.leaf_kappa_interval(p, k[retry], klo, khi))
-        better = kap < kappa[retry]
-        kwin[retry[better]] = 1
-        kappa[retry] = kap
-        sub = retry[better]
+
+    def tighten(rows: np.ndarray, k_range, code: int) -> None:
+        """kappa on ``rows`` from K's range over their boxes, where tighter; their margins redone."""
+        lo_k, hi_k = k_range(p.k, *_outward(c[rows], hw[rows]))
+        kap = np.fmin(kappa[rows], M.leaf_kappa_interval(p, k[rows], lo_k, hi_k))
+        better = kap < kappa[rows]
+        kwin[rows[better]] = code
+        kappa[rows] = kap
+        sub = rows[better]
         if len(sub):
             mb[sub], mc[sub], md[sub], _, _, _ = ev.margins(rx, rxh, ru, kappa, sub)
+
+    if len(retry):
+        tighten(retry, interval_bounds, 1)
         # Still failing: K's range by the linear relaxation (two backward passes per output).
         again = retry[~((mb[retry] >= 0) & (mc[retry] >= 0) & (md[retry] > 0)) & ev.finite_d[retry]]
         if len(again) and ref.linear and supports(p.k):
-            llo, lhi = linear_range(p.k, *_outward(c[again], hw[again]))
-            kap = np.fmin(kappa[again], M.leaf_kappa_interval(p, k[again], llo, lhi))
-            better = kap < kappa[again]
-            kwin[again[better]] = 2
-            kappa[again] = kap
-            sub = again[better]
-            if len(sub):
-                mb[sub], mc[sub], md[sub], _, _, _ = ev.margins(rx, rxh, ru, kappa, sub)
+            tighten(again, linear_range, 2)
     kw = tree.wins.kappa
     kw.lipschitz += int((kwin == 0).sum())
     kw.interval += int((kwin == 1).sum())
