@@ -20,7 +20,7 @@ from certifier.bounds import Bounds, lipschitz_bounds
 from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
 from certifier.refine import Refinement, refine_block
-from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, rank_margin, total
+from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
 from certifier.rounding import Rounding, network_rounding
 from certifier.rows import row_max, row_max_abs, row_min
 from formats.model import clamp_range
@@ -550,33 +550,26 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
             if bad.any() and sum(len(f) for f in failures) < collect:
                 failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
         for name, (margin, failed, viol) in checks.items():
-            violated = failed & viol
-            tally = st.tally(name)
-            tally.failed += int(failed.sum())
-            tally.violated += int(violated.sum())
-            key = rank_margin(margin)
-            tally.min_margin = min(tally.min_margin, float(np.min(key)))
-            for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
-                sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
-                if len(sel) == 0:
-                    continue
-                order = sel[_worst_order(key[sel], idx[ci[sel]], uj[sel])[:WORST]]
-                tally.add_rows(
-                    group,
-                    [
-                        {
-                            "key": (float(key[i]), tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
-                            "x": x[i].tolist(),
-                            "x_hat": xh[i].tolist(),
-                            "u_hat": p.ucentres[uj[i]].tolist(),
-                            "half_width": r,
-                            "input_half_width": p.rho,
-                            "margin": float(margin[i]),
-                            "status": "violated" if violated[i] else ("inconclusive" if failed[i] else "pass"),
-                        }
-                        for i in order
-                    ],
-                )
+
+            def row(i, k, status, margin=margin, ci=ci, uj=uj, x=x, xh=xh):  # used at once, in this loop
+                return {
+                    "key": (k, tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
+                    "x": x[i].tolist(),
+                    "x_hat": xh[i].tolist(),
+                    "u_hat": p.ucentres[uj[i]].tolist(),
+                    "half_width": r,
+                    "input_half_width": p.rho,
+                    "margin": float(margin[i]),
+                    "status": status,
+                }
+
+            st.tally(name).record(
+                margin,
+                failed,
+                viol,
+                lambda sel, key, ci=ci, uj=uj: sel[_worst_order(key[sel], idx[ci[sel]], uj[sel])],
+                row,
+            )
     return st
 
 

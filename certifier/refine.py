@@ -27,7 +27,7 @@ import numpy as np
 from cases.system import closed_loop_step
 from certifier import margins as M
 from certifier.relaxation import interval_bounds, linear_lower, linear_range, supports
-from certifier.results import WORST, StepResult, TreeStats, rank_margin
+from certifier.results import WORST, StepResult, TreeStats
 from certifier.rows import row_max, row_max_abs, row_min
 
 INF = np.inf
@@ -502,44 +502,36 @@ def _halvings(p, rx, rxh, ru, kappa, margins) -> np.ndarray:
 def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Refinement) -> None:
     """Counts, minimum margins and worst rows of the final leaves ``fi``."""
     ns = ref.n + ref.nh
+
+    def worst_first(sel, key):
+        """The rows ``sel`` by (margin, levels, indices), candidates only (the merge's own order)."""
+        if len(sel) > 4 * WORST:
+            kth = np.partition(key[sel], WORST - 1)[WORST - 1]
+            sel = sel[key[sel] <= kth]
+        j = fi[sel]
+        cols = [li[j, d] for d in range(li.shape[1] - 1, -1, -1)]
+        cols += [lvl[j, d] for d in range(lvl.shape[1] - 1, -1, -1)]
+        return sel[np.lexsort([*cols, key[sel]])]
+
     for name in margins:
-        margin, fail, vio = margins[name][fi], failed[name][fi], viol[name][fi]
-        violated = fail & vio
-        tally = st.tally(name)
-        tally.failed += int(fail.sum())
-        tally.violated += int(violated.sum())
-        key = rank_margin(margin)
-        tally.min_margin = min(tally.min_margin, float(np.min(key)))
-        for group, mask in (("violated", violated), ("inconclusive", fail & ~vio), ("tightest", None)):
-            sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
-            if len(sel) == 0:
-                continue
-            if len(sel) > WORST:  # the first WORST by (margin, levels, indices): the merge's own order
-                if len(sel) > 4 * WORST:
-                    kth = np.partition(key[sel], WORST - 1)[WORST - 1]
-                    sel = sel[key[sel] <= kth]
-                j = fi[sel]
-                cols = [li[j, d] for d in range(li.shape[1] - 1, -1, -1)]
-                cols += [lvl[j, d] for d in range(lvl.shape[1] - 1, -1, -1)]
-                sel = sel[np.lexsort([*cols, key[sel]])[:WORST]]
-            rows = []
-            for i in sel:
-                j = fi[i]
-                rows.append(
-                    {
-                        "key": (float(key[i]), tuple(int(v) for v in np.r_[lvl[j], li[j]]), int(depth[j])),
-                        "x": x[j].tolist(),
-                        "x_hat": xh[j].tolist(),
-                        "u_hat": uh[j].tolist(),
-                        "half_width": float(hw[j, :ns].max()),
-                        "input_half_width": float(hw[j, ns:].max()),
-                        "half_widths": hw[j].tolist(),
-                        "depth": int(depth[j]),
-                        "margin": float(margin[i]),
-                        "status": "violated" if violated[i] else ("inconclusive" if fail[i] else "pass"),
-                    }
-                )
-            tally.add_rows(group, rows)
+        margin = margins[name][fi]
+
+        def row(i, k, status, margin=margin):
+            j = fi[i]
+            return {
+                "key": (k, tuple(int(v) for v in np.r_[lvl[j], li[j]]), int(depth[j])),
+                "x": x[j].tolist(),
+                "x_hat": xh[j].tolist(),
+                "u_hat": uh[j].tolist(),
+                "half_width": float(hw[j, :ns].max()),
+                "input_half_width": float(hw[j, ns:].max()),
+                "half_widths": hw[j].tolist(),
+                "depth": int(depth[j]),
+                "margin": float(margin[i]),
+                "status": status,
+            }
+
+        st.tally(name).record(margin, failed[name][fi], viol[name][fi], worst_first, row)
 
 
 __all__ = ["Refinement", "measure_split_weights", "out_test", "refine_block"]

@@ -48,6 +48,24 @@ class Tally:
     def add_rows(self, group: str, rows: list[dict]) -> None:
         self.worst[group] = merge_worst(self.worst.get(group, []) + rows)
 
+    def record(self, margin, failed, viol, worst_first, row) -> None:
+        """Add a batch of this sub-check: failures, violated ones (failed at a genuine counterexample),
+        the smallest margin and the worst rows per group. ``worst_first(sel, key)`` gives at least the
+        first WORST of rows ``sel`` in the merge's order; ``row(i, key_i, status)`` a row's entry."""
+        import numpy as np
+
+        violated = failed & viol
+        self.failed += int(failed.sum())
+        self.violated += int(violated.sum())
+        key = rank_margin(margin)
+        self.min_margin = min(self.min_margin, float(np.min(key)))
+        for group, mask in (("violated", violated), ("inconclusive", failed & ~viol), ("tightest", None)):
+            sel = np.arange(len(margin)) if mask is None else np.nonzero(mask)[0]
+            if len(sel) == 0:
+                continue
+            status = lambda i: "violated" if violated[i] else ("inconclusive" if failed[i] else "pass")  # noqa: E731
+            self.add_rows(group, [row(i, float(key[i]), status(i)) for i in worst_first(sel, key)[:WORST]])
+
     @property
     def inconclusive(self) -> int:
         return self.failed - self.violated
