@@ -25,6 +25,7 @@ BUILTIN = {
     "linear": "cases.linear",
     "vehicle": "cases.vehicle",
     "double-pendulum": "cases.double_pendulum",
+    "pendulum": "cases.pendulum",
 }
 
 
@@ -136,7 +137,7 @@ def _exec_file(ref: str, path: Path, data: bytes) -> types.ModuleType:
 def load(ref: str, constants: str | None = None, *, expect_sha256: str | None = None, base: Path | None = None) -> Pair:
     """Resolve a case reference to a :class:`Pair`.
 
-    ``ref`` is a built-in name (``demo``, ``linear``, ``vehicle``, ``double-pendulum``), a
+    ``ref`` is a built-in name (``demo``, ``linear``, ``pendulum``, ``vehicle``, ``double-pendulum``), a
     ``package.module:attr`` or a ``path/file.py:attr``; ``attr`` is a Pair or a function defined in that
     module returning one (called with ``constants=`` when it accepts it). ``constants`` picks a constant
     set. With ``expect_sha256`` the defining file is hashed first and, if it differs, never executed

@@ -56,13 +56,13 @@ class Payload:
     LK: float
     fingerprint: str
     refine: bool = True
-    linear: bool = True
+    bounds: str = "closed-loop"
 
     @property
     def key(self) -> str:
         h = hashlib.sha256(self.model_bytes)
         h.update(json.dumps(self.manifest_obj, sort_keys=True).encode())
-        h.update(f"{self.case_sha256} {self.Lz!r} {self.LK!r} {self.fingerprint} {self.refine} {self.linear}".encode())
+        h.update(f"{self.case_sha256} {self.Lz!r} {self.LK!r} {self.fingerprint} {self.refine} {self.bounds}".encode())
         return h.hexdigest()
 
 
@@ -107,7 +107,7 @@ def problem_for(payload: Payload) -> Problem:
         ref = f"{_shipped_case(payload)}:{attr}"
     pair = cases.load(ref, m.constants or None, expect_sha256=payload.case_sha256)
     _CACHE.clear()  # one problem at a time per worker
-    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.linear)
+    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.bounds)
     return _CACHE[payload.key]
 
 

@@ -125,15 +125,15 @@ class Problem:
         grids: Grids,
         state_step: float,
         refine_grid=None,
-        linear: bool = True,
+        bounds: str = "closed-loop",
     ) -> Problem:
         """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds.
         With ``refine_grid`` (a manifest ``Grid``), C3 refines the root cells adaptively."""
         tcover = TCover(target, source, state_step, eps)
         refine = None
         if refine_grid is not None:
-            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, linear)
-        return Problem(
+            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, bounds)
+        p = Problem(
             target=target,
             source=source,
             z=z,
@@ -152,12 +152,14 @@ class Problem:
             rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, grids.rho, delta)),
             refine=refine,
         )
+        return p if refine is None else dataclasses.replace(p, refine=refine.for_problem(p))
 
     def with_networks(self, z: Network, k: Network, Lz: float, LK: float) -> Problem:
         """The same covers with other networks (the trainer's rounds); rounding bounds recomputed."""
         reach = _source_reach(self.source, self.tcover.r, self.rho, self.delta)
         rounding = network_rounding(z, k, self.target, self.source, reach)
-        return dataclasses.replace(self, z=z, k=k, Lz=Lz, LK=LK, rounding=rounding)
+        p = dataclasses.replace(self, z=z, k=k, Lz=Lz, LK=LK, rounding=rounding)
+        return p if p.refine is None else dataclasses.replace(p, refine=p.refine.for_problem(p))
 
     def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
         return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
@@ -611,6 +613,10 @@ def c3_result(merged: StepResult, refine: Refinement | None = None) -> CheckResu
             "split_weights": refine.weights.tolist(),
             "finest_half_widths": refine.finest_half_widths().tolist(),
             "smallest_leaf_half_widths": refine.half_widths(levels[None, :])[0].tolist(),
+            "bounds": refine.bounds,
+            "closed_loop": (
+                None if refine.bounds != "closed-loop" else (refine.closed_loop_note or "used where the others fail")
+            ),
             **tree,
         }
     res.margins = {

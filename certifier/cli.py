@@ -147,10 +147,11 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
 )
 @click.option(
     "--bounds",
-    type=click.Choice(["interval", "linear"]),
+    type=click.Choice(["interval", "linear", "closed-loop"]),
     default=DEFAULTS.bounds,
     show_default=True,
-    help="With --refine on: interval bounds of the networks, or intervals then a linear relaxation where they fail.",
+    help="With --refine on: interval bounds of the networks; linear: then a linear relaxation where they fail; "
+    "closed-loop: then the successors bounded through the closed loop (affine arithmetic) where those fail.",
 )
 @click.option("--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr.")
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")

@@ -53,7 +53,8 @@ class Options:
     checkpoint: str | None = None  # a file of finished C3 blocks, to resume an interrupted run
     cluster: str | None = None  # a Dask scheduler (tcp://HOST:8786, tls://..., or a scheduler file)
     cluster_timeout: float = 600.0  # seconds without any finished block before giving up
-    bounds: str = "linear"  # with refinement: "interval" (IBP) or "linear" (IBP, then the linear relaxation)
+    bounds: str = "closed-loop"  # with refinement: "interval" (IBP), "linear" (then the linear relaxation),
+    # "closed-loop" (then the closed loop in affine arithmetic, where the case supports it)
     refine: bool = True  # adaptive cells from the manifest's root grid (False: its uniform grid, as in v1.1)
 
 
@@ -85,14 +86,14 @@ class Outcome:
         return self
 
 
-def build_problem(m, pair, z, k, Lz, LK, refine: bool, linear: bool = True) -> Problem:
+def build_problem(m, pair, z, k, Lz, LK, refine: bool, bounds: str = "closed-loop") -> Problem:
     """The manifest's problem (covers, centres, rounding bounds) for the loaded pair and networks."""
     from certifier.cover import Grids
 
     target, source = with_spec(pair.target, m.target), with_spec(pair.source, m.source)
     grids = Grids.of_manifest(m)
     return Problem.on(
-        target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step, m.grid if refine else None, linear
+        target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step, m.grid if refine else None, bounds
     )
 
 
@@ -112,7 +113,7 @@ def cost_of(loaded: Loaded) -> dict:
     }
 
 
-def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, linear: bool = True) -> Problem:
+def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, bounds: str = "closed-loop") -> Problem:
     """The loaded certificate's problem, on the grids built at loading."""
     m = loaded.manifest
     target, source = with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source)
@@ -128,7 +129,7 @@ def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, linear: bool = Tr
         loaded.grids,
         m.grid.state_step,
         m.grid if refine else None,
-        linear,
+        bounds,
     )
 
 
@@ -254,7 +255,7 @@ def payload_of(loaded: Loaded, p: Problem) -> Payload:
         p.LK,
         own_fingerprint(),
         p.refine is not None,
-        p.refine is None or p.refine.linear,
+        "closed-loop" if p.refine is None else p.refine.bounds,
     )
 
 
@@ -283,7 +284,7 @@ def run(
     )
     refuse_if_too_expensive(cost, opts)
     p = plan(
-        loaded, zb, kb, opts.refine, opts.bounds == "linear"
+        loaded, zb, kb, opts.refine, opts.bounds
     )  # FormatError when a network can leave the float32 range
     out.rounding = p.rounding.to_json()
     say(

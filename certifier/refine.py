@@ -20,17 +20,20 @@ the manifest's minimum steps.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from cases.system import closed_loop_step
 from certifier import margins as M
+from certifier import successors
 from certifier.relaxation import interval_bounds, linear_lower, linear_range, supports
 from certifier.results import WORST, StepResult, TreeStats
 from certifier.rows import row_max, row_max_abs, row_min
 
 INF = np.inf
+BOUND_LEVELS = ("interval", "linear", "closed-loop")
 
 
 @dataclass(frozen=True)
@@ -45,10 +48,11 @@ class Refinement:
     weights: np.ndarray
     n: int
     nh: int
-    linear: bool = True  # escalate to the linear relaxation where intervals do not decide
+    bounds: str = "closed-loop"  # "interval", "linear" (then the relaxation) or "closed-loop" (then affine successors)
+    closed_loop_note: str | None = None  # why the closed loop cannot be bounded for this problem (None: it can)
 
     @staticmethod
-    def of(state_grid, input_grid, n: int, nh: int, grid, linear: bool = True) -> Refinement:
+    def of(state_grid, input_grid, n: int, nh: int, grid, bounds: str = "closed-loop") -> Refinement:
         """From the root grids (``AxisGrid`` over X x Xh and over Uh) and the manifest's ``Grid``."""
         low = np.r_[state_grid.low, input_grid.low].astype(np.float64)
         steps = np.r_[state_grid.steps, input_grid.steps].astype(np.float64)
@@ -62,7 +66,26 @@ class Refinement:
             while levels[d] < 60 and steps[d] / 2.0 ** (levels[d] + 1) >= finest[d] * (1 - 1e-12):
                 levels[d] += 1
         weights = np.ones(steps.size) if grid.split_weights is None else np.asarray(grid.split_weights, np.float64)
-        return Refinement(low, steps, np.maximum(np.abs(low), np.abs(high)), levels, weights, n, nh, linear)
+        if bounds not in BOUND_LEVELS:
+            raise ValueError(f"bounds must be one of {BOUND_LEVELS}, got {bounds!r}")
+        return Refinement(low, steps, np.maximum(np.abs(low), np.abs(high)), levels, weights, n, nh, bounds)
+
+    @property
+    def linear(self) -> bool:
+        """Escalate to the linear relaxation where intervals do not decide."""
+        return self.bounds in ("linear", "closed-loop")
+
+    @property
+    def closed_loop(self) -> bool:
+        """Then bound the successors by the closed loop in affine arithmetic (``certifier.successors``)."""
+        return self.bounds == "closed-loop" and self.closed_loop_note is None
+
+    def for_problem(self, p) -> Refinement:
+        """This refinement with the closed loop's availability for problem ``p`` recorded."""
+        from certifier.successors import available
+
+        note = available(p) if self.bounds == "closed-loop" else None
+        return dataclasses.replace(self, closed_loop_note=note)
 
     @property
     def dims(self) -> int:
@@ -274,6 +297,14 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     yh_mag = row_max_abs(yh)
     exrad = M.exemption_radius(p, rhoh)
     exempt = np.isfinite(yh_mag) & (beyond > exrad + yh_round + M.arithmetic(beyond, exrad, yh_mag, S_mag))
+    tree.wins.exempt.lipschitz += int(exempt.sum())
+    if ref.closed_loop:  # the source successor's whole range, by affine arithmetic, where the box does not decide
+        cand = np.nonzero(~exempt & np.isfinite(yh_mag) & (beyond > 0))[0]
+        if len(cand):
+            ex, bad = successors.source_exempt(p, c[cand], hw[cand], yh[cand], yh_round[cand])
+            exempt[cand[ex]] = True
+            tree.wins.exempt.closed_loop += int(ex.sum())
+            tree.mismatch += int(bad.sum())
     st.exempt += int(exempt.sum())
     st.pairs += int(exempt.sum())
     tree.finish(lvl[exempt])
@@ -342,6 +373,20 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
             dw.linear += int((md_l > 0).sum())
             md[hope[rest]] = md_l
     md = np.where(ev.finite_d, md, np.nan)
+    tree.wins.b.lipschitz += int((mb >= 0).sum())
+    tree.wins.c.lipschitz += int((mc >= 0).sum())
+    if ref.closed_loop:  # still failing: the successors bounded through the closed loop
+        fails = ~((mb >= 0) & (mc >= 0) & (md > 0))
+        cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d)[0]
+        if len(cl):
+            cb, cc, cd, bad = successors.margins(p, c[cl], hw[cl], y[cl], yh[cl], y_round[cl], yh_round[cl])
+            tree.mismatch += int(bad.sum())
+            for w, m, new, ok in ((tree.wins.b, mb, cb, 0), (tree.wins.c, mc, cc, 0), (dw, md, cd, 1)):
+                old_pass = (m[cl] > 0) if ok else (m[cl] >= 0)
+                merged_m = np.fmax(m[cl], new)
+                new_pass = (merged_m > 0) if ok else (merged_m >= 0)
+                w.closed_loop += int((new_pass & ~old_pass).sum())
+                m[cl] = merged_m
     margins = {"b_domain": mb, "c_output": mc, "d_relation": md}
     if probe is not None:
         probe[at] = np.where(np.isnan(mb) | np.isnan(mc) | np.isnan(md), -np.inf, np.minimum(np.minimum(mb, mc), md))

@@ -82,11 +82,11 @@ def _inputs(net: Network, lo: np.ndarray, hi: np.ndarray) -> list:
     return ins
 
 
-def _linear_lower(net: Network, ins: list, lo: np.ndarray, hi: np.ndarray, sign: float, output: int) -> np.ndarray:
-    layers, clamps = _split_tail(net)
-    n = lo.shape[0]
-    lam = np.zeros((n, net.out_dim))
-    lam[:, output] = float(sign)
+def _backward(layers: list, ins: list, lam: np.ndarray):
+    """The relaxation propagated from the output coefficients ``lam`` back to the network's input:
+    (input coefficients, constant, sum of the constant's terms' magnitudes, their count, rounding bound
+    of the backward products). ``ins`` bounds every layer's input (IBP, or tighter)."""
+    n = lam.shape[0]
     const = np.zeros(n)
     const_abs = np.zeros(n)  # sum of the magnitudes of every term added into const
     terms = 0  # how many terms were added into const (for its rounding bound)
@@ -120,18 +120,97 @@ def _linear_lower(net: Network, ins: list, lo: np.ndarray, hi: np.ndarray, sign:
             const_abs += np.sum(np.abs(shift), axis=1)
             terms += lam.shape[1]
             lam = lam * coef
+    return lam, const, const_abs, terms, err
+
+
+def _finish(val: np.ndarray, val_err: np.ndarray, const, const_abs, terms: int, err) -> np.ndarray:
+    """The lower bound ``val + const`` lowered by every rounding bound and moved one float down; a
+    non-finite result is -inf (it decides nothing)."""
+    total = val + const
+    err = err + val_err + gamma(terms + 2, U64) * (const_abs + np.abs(val) + np.abs(total))
+    bound = np.nextafter(total - up(err), -np.inf)
+    return np.where(np.isfinite(bound), bound, -np.inf)
+
+
+def _start(net: Network, n: int, sign: float, output: int) -> np.ndarray:
+    lam = np.zeros((n, net.out_dim))
+    lam[:, output] = float(sign)
+    return lam
+
+
+def _linear_lower(net: Network, ins: list, lo: np.ndarray, hi: np.ndarray, sign: float, output: int) -> np.ndarray:
+    layers, clamps = _split_tail(net)
+    lam, const, const_abs, terms, err = _backward(layers, ins, _start(net, lo.shape[0], sign, output))
     # The input box: min of lam . v over [lo, hi].
     corner = np.where(lam >= 0, lo, hi)
     val = np.sum(lam * corner, axis=1)
-    err += gamma(lo.shape[1] + 2, U64) * np.sum(np.abs(lam) * np.maximum(np.abs(lo), np.abs(hi)), axis=1)
-    total = val + const
-    err += gamma(terms + 2, U64) * (const_abs + np.abs(val) + np.abs(total))
-    bound = np.nextafter(total - up(err), -np.inf)
-    bound = np.where(np.isfinite(bound), bound, -np.inf)
+    val_err = gamma(lo.shape[1] + 2, U64) * np.sum(np.abs(lam) * np.maximum(np.abs(lo), np.abs(hi)), axis=1)
+    bound = _finish(val, val_err, const, const_abs, terms, err)
     for clamp in clamps:  # monotone: the lower bound of sign * clamp(out), in order
         lo_c, hi_c = float(clamp.low[output]), float(clamp.high[output])
         bound = np.clip(bound, lo_c, hi_c) if sign > 0 else np.clip(bound, -hi_c, -lo_c)
     return bound
 
 
-__all__ = ["interval_bounds", "linear_lower", "linear_range", "supports"]
+def linear_bounds_form(net: Network, lo: np.ndarray, hi: np.ndarray, output: int = 0):
+    """Linear functions bounding output ``output`` of the network *before its trailing clamps* over each
+    row's box: ``lam_lo . v + off_lo <= net_body(v) <= lam_hi . v + off_hi`` for every v in [lo, hi]
+    (the offsets carry every rounding bound of the backward pass). Returns (lam_lo, off_lo, lam_hi,
+    off_hi); the trailing clamps are ``_split_tail(net)[1]``, for the caller to apply."""
+    if not supports(net):
+        raise ValueError("the linear relaxation needs an affine/ReLU chain")
+    layers, _ = _split_tail(net)
+    n = lo.shape[0]
+
+    def one(a, b):
+        ins = _inputs(net, a, b)
+        out = []
+        for sign in (1.0, -1.0):
+            lam, const, const_abs, terms, err = _backward(layers, ins, _start(net, a.shape[0], sign, output))
+            # The offset alone (the caller evaluates lam . v rigorously): its own sums' rounding too.
+            off = np.nextafter(const - up(err + gamma(terms + 2, U64) * (const_abs + np.abs(const))), -np.inf)
+            out += [sign * lam, sign * off] if sign > 0 else [-lam, np.nextafter(-off, np.inf)]
+        return tuple(out)
+
+    if n == 0:
+        d = lo.shape[1]
+        z = np.zeros((0, d))
+        return z, np.zeros(0), z, np.zeros(0)
+    return blocked(one, lo, hi)
+
+
+def linear_lower_form(net: Network, form) -> np.ndarray:
+    """A rigorous lower bound of ``net(w)[:, 0]`` over every w of the affine form ``form`` (rows (N, D),
+    ``certifier.affine.Form``): the first layer's pre-activations are bounded from the form itself (its
+    correlations kept), the rest by IBP, then the relaxation is minimised over the form."""
+    if not supports(net) or not isinstance(net.layers[0], Affine):
+        raise ValueError("the linear relaxation needs an affine/ReLU chain starting with an affine layer")
+    layers, clamps = _split_tail(net)
+    first = layers[0]
+    n = len(form)
+    if n == 0:
+        return np.zeros(0)
+
+    def one(c, g, e):
+        from certifier.affine import Form
+
+        f = Form(c, g, e)
+        hull = (f.lower(), f.upper())
+        p1 = f.affine(first.W, first.b)
+        ins = [hull]
+        a, b = p1.lower(), p1.upper()
+        for layer in layers[1:]:
+            ins.append((a, b))
+            a, b = layer.interval(a, b)
+        lam, const, const_abs, terms, err = _backward(layers, ins, _start(net, c.shape[0], 1.0, 0))
+        val = f.dot(lam).lower()  # rigorous: the minimum of lam . w over the form, rounded down
+        bound = _finish(val, np.zeros_like(val), const, const_abs, terms, err)
+        for clamp in clamps:
+            bound = np.clip(bound, float(clamp.low[0]), float(clamp.high[0]))
+        return (bound,)
+
+    (out,) = blocked(one, form.c, form.g, form.e)
+    return out
+
+
+__all__ = ["interval_bounds", "linear_bounds_form", "linear_lower", "linear_lower_form", "linear_range", "supports"]

@@ -82,7 +82,7 @@ class Tally:
         return Tally(int(obj["failed"]), int(obj["violated"]), float(obj["min_margin"]), worst)
 
 
-BOUNDS = ("lipschitz", "interval", "linear")
+BOUNDS = ("lipschitz", "interval", "linear", "closed_loop")
 
 
 @dataclass
@@ -92,6 +92,7 @@ class Wins:
     lipschitz: int = 0
     interval: int = 0
     linear: int = 0
+    closed_loop: int = 0
 
     def __add__(self, other: Wins) -> Wins:
         return Wins(*(getattr(self, b) + getattr(other, b) for b in BOUNDS))
@@ -102,25 +103,17 @@ class Wins:
 
 @dataclass
 class BoundWins:
-    """Which bound won the out test (an upper bound of z), kappa (K's range) and (d) (a lower bound of z)."""
+    """Which bound decided the out test (an upper bound of z), kappa (K's range), the exemption, (b), (c)
+    and (d) (a lower bound of z)."""
 
     out: Wins = field(default_factory=Wins)
     kappa: Wins = field(default_factory=Wins)
     d: Wins = field(default_factory=Wins)
+    exempt: Wins = field(default_factory=Wins)
+    b: Wins = field(default_factory=Wins)
+    c: Wins = field(default_factory=Wins)
 
-    KINDS = ("out", "kappa", "d")
-
-    def add(self, kind: str, lipschitz, interval, won_linear, smaller: bool) -> None:
-        """Count, per row, whether the Lipschitz or the interval bound was tighter (the linear relaxation
-        counts where it improved on both: ``won_linear``)."""
-        import numpy as np
-
-        w = getattr(self, kind)
-        lin = np.zeros(len(lipschitz), bool) if won_linear is None else won_linear
-        iv = (interval < lipschitz) if smaller else (interval > lipschitz)
-        w.linear += int(lin.sum())
-        w.interval += int((iv & ~lin).sum())
-        w.lipschitz += int((~iv & ~lin).sum())
+    KINDS = ("out", "kappa", "d", "exempt", "b", "c")
 
     def __add__(self, other: BoundWins) -> BoundWins:
         return BoundWins(*(getattr(self, k) + getattr(other, k) for k in self.KINDS))
@@ -130,7 +123,7 @@ class BoundWins:
 
     @staticmethod
     def from_json(obj: dict) -> BoundWins:
-        return BoundWins(*(Wins(**{b: int(obj[k][b]) for b in BOUNDS}) for k in BoundWins.KINDS))
+        return BoundWins(*(Wins(**{b: int(obj.get(k, {}).get(b, 0)) for b in BOUNDS}) for k in BoundWins.KINDS))
 
 
 @dataclass
@@ -146,6 +139,7 @@ class TreeStats:
     max_levels: tuple[int, ...] = ()  # per dimension, the most halvings of a final leaf
     peak_leaves: int = 0  # leaves held at once (memory), at most
     wins: BoundWins = field(default_factory=BoundWins)
+    mismatch: int = 0  # rows whose closed-loop forms did not hold the case's own f at the centre (no bound)
 
     def finish(self, lvl) -> None:
         """Count final leaves with these levels (rows of per-dimension halvings)."""
@@ -176,6 +170,7 @@ class TreeStats:
             levels,
             max(self.peak_leaves, other.peak_leaves),
             self.wins + other.wins,
+            self.mismatch + other.mismatch,
         )
 
     def to_json(self) -> dict:
@@ -189,6 +184,7 @@ class TreeStats:
             "max_levels": list(self.max_levels),
             "peak_leaves": self.peak_leaves,
             "wins": self.wins.to_json(),
+            "closed_loop_mismatch": self.mismatch,
         }
 
     @staticmethod
@@ -203,6 +199,7 @@ class TreeStats:
             tuple(int(v) for v in obj["max_levels"]),
             int(obj["peak_leaves"]),
             BoundWins.from_json(obj["wins"]),
+            int(obj.get("closed_loop_mismatch", 0)),
         )
 
 

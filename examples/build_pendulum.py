@@ -1,0 +1,87 @@
+"""Build examples/pendulum: the hand-written certificate of the sim-to-real pendulum (no torch, no training).
+
+The relation and interface are ``cases.pendulum.reference_networks``; the grid is the case's defaults
+(roots 0.05 in the states, 0.1 in the input, halved down to 1/16 of that), the split weights measured by
+``certifier.refine.measure_split_weights`` as nsr-train does. Only adaptive cells with closed-loop
+successor bounds certify it (README "Figures"; docs/reproduction.md).
+
+python examples/build_pendulum.py [OUT_DIR] [--half-box H]   (H: the source box [-H, H]^2, default 0.25;
+0.5 is the case's own box)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import cases
+from cases.pendulum import reference_networks
+from certifier.bounds import lipschitz_bounds
+from formats.certificate import write_certificate
+from formats.files import write_json_atomic
+from formats.manifest import Grid
+
+HERE = Path(__file__).resolve().parent
+
+
+def build(
+    out_dir: str | Path, *, half_box: float | None = None, levels: int = 4, weights: bool = True, **bugs
+) -> tuple[Path, Path]:
+    """Write the certificate; ``half_box`` H sets the source box [-H, H]^2 (default 0.25, at most the
+    case's 0.5; the target's box is [-H - 0.1, H + 0.1] x [-H - 0.95, H + 0.95]; below 0.25 both
+    initial sets shrink to [-0.8 H, 0.8 H]^2), ``levels`` the halvings allowed per dimension (the case's
+    minimum steps are 4 levels below its roots), ``bugs`` go to ``reference_networks`` (the tests plant bugs this way)."""
+    from certifier.engine import plan
+    from certifier.load import load
+    from certifier.refine import measure_split_weights
+    from formats.certificate import system_spec
+
+    pair = cases.load("pendulum")
+    z, k = reference_networks(**bugs)
+    d = pair.defaults
+    target, source = system_spec(pair.target), system_spec(pair.source)
+    H = 0.25 if half_box is None else float(half_box)
+    if H != 0.5:  # X_hat = [-H, H]^2; X keeps room for the relation (+eps, +0.75, and the successors)
+        from cases.system import Box
+
+        init = Box([-0.8 * H, -0.8 * H], [0.8 * H, 0.8 * H]) if H < 0.25 else source.initial
+        source = dataclasses.replace(source, states=Box([-H, -H], [H, H]), initial=init)
+        target = dataclasses.replace(target, states=Box([-H - 0.1, -H - 0.95], [H + 0.1, H + 0.95]), initial=init)
+    zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
+    model, manifest = write_certificate(
+        out_dir,
+        pair,
+        z,
+        k,
+        epsilon=d["epsilon"],
+        target=target,
+        source=source,
+        grid=Grid(
+            d["state_step"],
+            d["input_step"],
+            d["initial_step"],
+            witness_step=d["initial_step"],
+            min_state_step=d["state_step"] / 2**levels,
+            min_input_step=d["input_step"] / 2**levels,
+        ),
+        training={"eta": d["eta"], "gamma": d["gamma"], "seed": None, "iterations": 0, "method": "hand-written"},
+        claims={"L_z": zb.used, "L_V": zb.used / 4, "L_K": kb.used},
+    )
+    if weights:
+        loaded = load(model, manifest)
+        p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
+        doc = json.loads(Path(manifest).read_text())
+        doc["grid"]["split_weights"] = [float(f"{w:.6g}") for w in measure_split_weights(p)]
+        write_json_atomic(manifest, doc)
+    return model, manifest
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", nargs="?", default=str(HERE / "pendulum"))
+    ap.add_argument("--half-box", type=float, default=None)
+    args = ap.parse_args()
+    for path in build(args.out, half_box=args.half_box):
+        print(path)
