@@ -2,11 +2,16 @@
 
 For each shipped certificate and an epsilon sweep over the demo networks, the manifest is rewritten
 with root steps and minimum steps (the finest leaf the refinement may reach), split weights are
-measured as nsr-train measures them, and three runs are timed on all cores:
+measured as nsr-train measures them, and four runs are timed on all cores:
 
 * uniform: ``--refine off`` on a grid whose step is the minimum step (skipped above --uniform-max
   pairs: the cover's upper bound is printed instead);
-* adaptive with interval bounds (``--bounds interval``) and with the linear escalation (the default).
+* adaptive with interval bounds (``--bounds interval``), with the linear escalation (``--bounds
+  linear``) and with the closed-loop successor bounds after that (``--bounds closed-loop``, the default).
+
+The pendulum (examples/pendulum, built by examples/build_pendulum.py) runs only the default: its
+uniform grid at the finest step is far beyond any budget (the cover's bound is printed), and the
+interval and linear levels split its leaves down to the minimum size without certifying it.
 
 It prints one row per configuration (pairs or evaluations, wall seconds, verdict) and, last,
 ``demo: uniform N pairs, adaptive M evaluations, ratio R`` for the shipped demo at its epsilon.
@@ -34,18 +39,29 @@ from certifier.refine import measure_split_weights  # noqa: E402
 from formats.files import write_json_atomic  # noqa: E402
 from formats.versions import MANIFEST_VERSION  # noqa: E402
 
-# (label, example folder, epsilon, root step, minimum step)
+# (label, example folder, epsilon, root step, minimum step, closed loop only)
 CONFIGS = [
-    ("linear", "linear", None, 0.06, 0.02),
-    ("demo", "demo", None, 0.04, 0.01),
-    ("demo eps=0.03", "demo", 0.03, 0.02, 0.005),
-    ("demo eps=0.02", "demo", 0.02, 0.02, 0.0025),
+    ("linear", "linear", None, 0.06, 0.02, False),
+    ("demo", "demo", None, 0.04, 0.01, False),
+    ("demo eps=0.03", "demo", 0.03, 0.02, 0.005, False),
+    ("demo eps=0.02", "demo", 0.02, 0.02, 0.0025, False),
+    ("pendulum", "pendulum", None, None, None, True),
 ]
 
 
-def manifest_for(folder: Path, out: Path, eps, step: float, fine: float | None) -> Path:
-    """The example's manifest with epsilon, root steps (and minimum steps, weights) replaced."""
+def manifest_for(folder: Path, out: Path, eps, step: float | None, fine: float | None, uniform: bool) -> Path:
+    """The example's manifest with epsilon, root steps (and minimum steps, weights) replaced; with
+    ``step`` None the example's own grid (its minimum steps as the uniform step when ``uniform``)."""
     doc = json.loads((folder / "manifest.json").read_text())
+    if step is None:
+        g = doc["grid"]
+        if uniform:
+            g.update(state_step=g["min_state_step"], input_step=g["min_input_step"])
+            for key in ("min_state_step", "min_input_step", "split_weights"):
+                g.pop(key, None)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(out, doc)
+        return out
     doc["format_version"] = MANIFEST_VERSION
     if eps is not None:
         doc["epsilon"] = eps
@@ -82,15 +98,19 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="nsr-bench-"))
     print(f"cores: {os.cpu_count()}; uniform runs up to {args.uniform_max:,} pairs")
     print(
-        "| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict | adaptive, + linear: evaluations | s | verdict | ratio |"
+        "| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict "
+        "| adaptive, + linear: evaluations | s | verdict | adaptive, + closed loop: evaluations | s | verdict | ratio |"
     )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- " * 15 + "|")
     last = None
-    for label, name, eps, step, fine in configs:
+    for label, name, eps, step, fine, only in configs:
         folder = ROOT / "examples" / name
         model = folder / "model.onnx"
-        uni = manifest_for(folder, tmp / label / "uniform.json", eps, fine, None)
-        ada = manifest_for(folder, tmp / label / "adaptive.json", eps, step, fine)
+        uni = manifest_for(folder, tmp / label / "uniform.json", eps, fine, None, True)
+        ada = manifest_for(folder, tmp / label / "adaptive.json", eps, step, fine, False)
+        if fine is None:
+            fine = json.loads(ada.read_text())["grid"]["min_state_step"]
+            step = json.loads(ada.read_text())["grid"]["state_step"]
         bound = cost_of(load(model, uni))["pairs_upper_bound"]
         if bound <= args.uniform_max:
             counts, wall_u, verdict_u = timed(model, uni, refine=False)
@@ -98,17 +118,22 @@ def main() -> None:
         else:
             n_u, wall_u, verdict_u = None, None, "not run"
             uni_cells = f"<= {bound:,}"
-        ci, wall_i, verdict_i = timed(model, ada, bounds="interval")
-        cl, wall_l, verdict_l = timed(model, ada, bounds="linear")
-        ratio = f"{n_u / cl['evaluations']:.1f}" if n_u else "-"
+        cells = []
+        for bounds in ("interval", "linear", "closed-loop"):
+            if only and bounds != "closed-loop":
+                cells.append("not run | - | -")
+                continue
+            counts, wall, verdict = timed(model, ada, bounds=bounds)
+            cells.append(f"{counts['evaluations']:,} | {wall:.1f} | {verdict}")
+        best = counts["evaluations"]
+        ratio = f"{n_u / best:.1f}" if n_u else "-"
         wu = "-" if wall_u is None else f"{wall_u:.1f}"
         print(
-            f"| {label} | {fine} (roots {step}) | {uni_cells} | {wu} | {verdict_u} | {ci['evaluations']:,} | "
-            f"{wall_i:.1f} | {verdict_i} | {cl['evaluations']:,} | {wall_l:.1f} | {verdict_l} | {ratio} |",
+            f"| {label} | {fine} (roots {step}) | {uni_cells} | {wu} | {verdict_u} | {' | '.join(cells)} | {ratio} |",
             flush=True,
         )
         if label == "demo":
-            last = (n_u, cl["evaluations"])
+            last = (n_u, best)
     if last and last[0]:
         print(f"demo: uniform {last[0]:,} pairs, adaptive {last[1]:,} evaluations, ratio {last[0] / last[1]:.1f}")
 

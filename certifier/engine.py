@@ -283,9 +283,7 @@ def run(
         f"{cost['witnesses']:,} witnesses"
     )
     refuse_if_too_expensive(cost, opts)
-    p = plan(
-        loaded, zb, kb, opts.refine, opts.bounds
-    )  # FormatError when a network can leave the float32 range
+    p = plan(loaded, zb, kb, opts.refine, opts.bounds)  # FormatError when a network can leave the float32 range
     out.rounding = p.rounding.to_json()
     say(
         f"rounding: deployed float32 K within {p.k_error:.3g} of nsr's float64 K (added to kappa); "

@@ -277,7 +277,6 @@ def test_closed_loop_decides_pendulum_leaves_the_other_bounds_cannot():
     assert cl[0] > 2 * lin[0] + 20, passed
 
 
-
 def test_a_false_pendulum_certificate_fails_with_a_counterexample(tmp_path):
     """An interface whose gains are 20% short does not cancel the mismatch: FAIL, with violated (d)
     rows (genuine counterexamples at leaf centres), whatever the closed loop bounds."""
@@ -288,3 +287,23 @@ def test_a_false_pendulum_certificate_fails_with_a_counterexample(tmp_path):
     c3 = out.checks[-1]
     assert not c3.passed
     assert c3.counts["d_relation_violated"] > 0 and c3.worst["d_relation"]["violated"]
+
+
+@pytest.mark.parametrize("args", [["--chunk-size", "300", "--workers", "2"]])
+def test_closed_loop_report_is_the_same_for_every_chunk_size_and_worker_count(tmp_path, args):
+    """The closed-loop bounds are computed in fixed blocks of rows: C3's report (counts, margins, worst
+    leaves, the tree and which bound decided) does not depend on the chunk size or the worker count."""
+    import json
+
+    from click.testing import CliRunner
+
+    from certifier.cli import main
+
+    paths = _build_pendulum(tmp_path, half_box=0.05)
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    r1 = CliRunner().invoke(main, [*map(str, paths), "--workers", "1", "--json", str(a)])
+    r2 = CliRunner().invoke(main, [*map(str, paths), *args, "--json", str(b)])
+    assert r1.exit_code == r2.exit_code == 0, r1.output + r2.output
+    c3 = [next(c for c in json.loads(p.read_text())["checks"] if c["name"] == "C3") for p in (a, b)]
+    assert c3[0] == c3[1]
+    assert c3[0]["details"]["refinement"]["wins"]["d"]["closed_loop"] > 0
