@@ -38,14 +38,12 @@ def available(p) -> str | None:
     """None when the closed loop can be bounded for this problem; else the reason it cannot."""
     if not (supports(p.k) and supports(p.z)):
         return "the networks are not affine/ReLU chains"
-    n, nh, m = p.target.n, p.source.n, p.source.m
     c = np.r_[(p.target.states.low + p.target.states.high) / 2, (p.source.states.low + p.source.states.high) / 2]
     c = np.r_[c, (p.source.inputs.low + p.source.inputs.high) / 2][None, :]
     try:
         _forms(p, c, np.full_like(c, 1e-3))
     except Exception as exc:  # noqa: BLE001 - any failure of the case's code on forms: not available
         return f"the case's dynamics are not supported by affine arithmetic ({type(exc).__name__}: {exc})"
-    del n, nh, m
     return None
 
 
