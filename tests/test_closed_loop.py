@@ -307,3 +307,53 @@ def test_closed_loop_report_is_the_same_for_every_chunk_size_and_worker_count(tm
     c3 = [next(c for c in json.loads(p.read_text())["checks"] if c["name"] == "C3") for p in (a, b)]
     assert c3[0] == c3[1]
     assert c3[0]["details"]["refinement"]["wins"]["d"]["closed_loop"] > 0
+
+
+def test_closed_loop_exemption_only_when_every_source_successor_leaves():
+    """A leaf is exempt by the closed loop only if every sampled source successor misses X_hat; and the
+    pendulum's edge leaves do get exempt this way (the test is not vacuous)."""
+    p = _problem("pendulum")
+    s = p.source
+    n, nh = p.target.n, s.n
+    rng = np.random.default_rng(12)
+    lo = np.r_[p.target.states.low, s.states.low, s.inputs.low]
+    hi = np.r_[p.target.states.high, s.states.high, s.inputs.high]
+    c = rng.uniform(lo, hi, size=(4000, lo.size))
+    c[:, n : n + nh] = rng.uniform(0.35, 0.5, size=(4000, nh)) * rng.choice([-1, 1], size=(4000, 1))
+    hw = rng.uniform(0.001, 0.03, size=(4000, lo.size))
+    yh = s.step(c[:, n : n + nh], c[:, n + nh :], np)
+    ex, bad = S.source_exempt(p, c, hw, yh, np.zeros(len(c)))
+    assert not bad.any() and ex.sum() > 100
+    pts, _ = _sample(c[ex], hw[ex], rng, 200)
+    for pt in pts:
+        succ = s.step(pt[:, n : n + nh], pt[:, n + nh :], np)
+        outside = np.any((succ < s.states.low) | (succ > s.states.high), axis=1)
+        assert outside.all()
+
+
+def test_closed_loop_margins_hold_at_every_sampled_successor():
+    """Where the closed-loop (b), (c) or (d) margin passes, every sampled successor of the leaf (with
+    any deployed K) is in X, epsilon-close, and related; leaves near the diagonal, so many pass."""
+    p = _problem("pendulum")
+    t, s = p.target, p.source
+    rng = np.random.default_rng(13)
+    N = 600
+    xh = rng.uniform(-0.4, 0.4, size=(N, 2))
+    x = xh + rng.uniform(-1, 1, size=(N, 2)) * [0.03, 0.2]
+    c = np.concatenate([x, xh, rng.uniform(-1, 1, size=(N, 1))], axis=1)
+    hw = rng.uniform(0.0005, 0.01, size=c.shape)
+    k = p.k.forward(c)
+    y, yh = t.step(x, k, np), s.step(xh, c[:, 4:], np)
+    zero = np.zeros(N)
+    mb, mc, md, bad = S.margins(p, c, hw, y, yh, zero + 1e-15, zero + 1e-15)
+    assert not bad.any() and (mb >= 0).sum() > 100 and (mc >= 0).sum() > 100 and (md > 0).sum() > 100
+    pts, _ = _sample(c, hw, rng, 100)
+    for pt in pts:
+        kk = np.clip(p.k.forward(pt) + p.k_error * rng.uniform(-1, 1, size=(N, 1)), -3, 3)
+        yy, yyh = t.step(pt[:, :2], kk, np), s.step(pt[:, 2:4], pt[:, 4:], np)
+        room = np.min(np.minimum(yy - t.states.low, t.states.high - yy), axis=1)
+        assert np.all(room[mb >= 0] >= p.delta)
+        err = np.abs(yy[:, 0] - yyh[:, 0])
+        assert np.all(err[mc >= 0] <= p.eps - p.delta)
+        zz = p.z.forward(np.concatenate([yy, yyh], axis=1))[:, 0]
+        assert np.all(zz[md > 0] > p.delta)
