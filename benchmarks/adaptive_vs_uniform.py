@@ -32,10 +32,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from certifier.bounds import lipschitz_bounds  # noqa: E402
-from certifier.engine import Options, cost_of, plan, run  # noqa: E402
+from certifier.engine import Options, cost_of, run  # noqa: E402
 from certifier.load import load  # noqa: E402
-from certifier.refine import measure_split_weights  # noqa: E402
+from certifier.refine import write_split_weights  # noqa: E402
 from formats.files import write_json_atomic  # noqa: E402
 from formats.versions import MANIFEST_VERSION  # noqa: E402
 
@@ -73,10 +72,7 @@ def manifest_for(folder: Path, out: Path, eps, step: float | None, fine: float |
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out, doc)
     if fine is not None:
-        loaded = load(folder / "model.onnx", out)
-        p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
-        doc["grid"]["split_weights"] = [float(f"{w:.6g}") for w in measure_split_weights(p)]
-        write_json_atomic(out, doc)
+        write_split_weights(folder / "model.onnx", out)
     return out
 
 

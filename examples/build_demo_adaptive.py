@@ -16,10 +16,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from certifier.bounds import lipschitz_bounds
-from certifier.engine import plan
-from certifier.load import load
-from certifier.refine import measure_split_weights
+from certifier.refine import write_split_weights
 from formats.files import write_json_atomic
 from formats.versions import MANIFEST_VERSION
 
@@ -47,10 +44,7 @@ def build(out_dir: str | Path) -> tuple[Path, Path]:
         shutil.copyfile(src / "model.onnx", model)
     manifest = out / "manifest.json"
     write_json_atomic(manifest, doc)
-    loaded = load(model, manifest)
-    p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
-    doc["grid"]["split_weights"] = [float(f"{w:.6g}") for w in measure_split_weights(p)]
-    write_json_atomic(manifest, doc)
+    write_split_weights(model, manifest)
     return model, manifest
 
 

@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 import cases
 from cases.pendulum import reference_networks
 from certifier.bounds import lipschitz_bounds
 from formats.certificate import write_certificate
-from formats.files import write_json_atomic
 from formats.manifest import Grid
 
 HERE = Path(__file__).resolve().parent
@@ -33,9 +31,7 @@ def build(
     case's 0.5; the target's box is [-H - 0.1, H + 0.1] x [-H - 0.95, H + 0.95]; below 0.25 both
     initial sets shrink to [-0.8 H, 0.8 H]^2), ``levels`` the halvings allowed per dimension (the case's
     minimum steps are 4 levels below its roots), ``bugs`` go to ``reference_networks`` (the tests plant bugs this way)."""
-    from certifier.engine import plan
-    from certifier.load import load
-    from certifier.refine import measure_split_weights
+    from certifier.refine import write_split_weights
     from formats.certificate import system_spec
 
     pair = cases.load("pendulum")
@@ -70,11 +66,7 @@ def build(
         claims={"L_z": zb.used, "L_V": zb.used / 4, "L_K": kb.used},
     )
     if weights:
-        loaded = load(model, manifest)
-        p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
-        doc = json.loads(Path(manifest).read_text())
-        doc["grid"]["split_weights"] = [float(f"{w:.6g}") for w in measure_split_weights(p)]
-        write_json_atomic(manifest, doc)
+        write_split_weights(model, manifest)
     return model, manifest
 
 

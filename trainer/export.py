@@ -8,7 +8,7 @@ import torch
 
 from cases.system import Pair
 from certifier.bounds import lipschitz_bounds
-from certifier.refine import measure_split_weights
+from certifier.refine import split_weights
 from formats.certificate import write_certificate
 from formats.manifest import Grid
 from trainer.train import Trainer
@@ -22,7 +22,7 @@ def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tupl
     rounding = final.rounding
     weights = None
     if final.refine is not None:  # measured once here, so the certifier's tree is the same everywhere
-        weights = tuple(float(f"{w:.6g}") for w in measure_split_weights(final))
+        weights = tuple(split_weights(final))
     last = tr.history[tr.best[3]] if tr.best else None
     return write_certificate(
         out_dir,
