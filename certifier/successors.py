@@ -18,8 +18,9 @@ successor (f(x, u), f_hat(x_hat, u_hat)) of the leaf for every u the deployed K 
 
 each a sound bound on the same exact quantity the Lipschitz margin bounds, taken where tighter.
 A case whose code affine arithmetic does not model (``affine.Unsupported``) simply gets none of this.
-At every leaf's centre the forms must hold nsr's own float64 evaluation of f (within its case-rounding
-allowance): a row where they do not is counted as a mismatch and gets no closed-loop bound.
+At every leaf's centre the forms must hold nsr's own float64 evaluation of f, f_hat and h - h_hat at the
+centre's successors (within their case-rounding allowances): a row where they do not is counted as a
+mismatch and gets no closed-loop bound.
 """
 
 from __future__ import annotations
@@ -133,7 +134,10 @@ def margins(p, c, hw, y, yh, y_round, yh_round):
                 )
         except Exception:  # noqa: BLE001 - the probe passed; a later failure only withholds the bound
             return nan, nan, nan, np.ones(len(c))
-        ok = _holds(fy, y, y_round) & _holds(fyh, yh, yh_round)
+        with np.errstate(all="ignore"):
+            dnum = t.output(y, np) - s.output(yh, np)
+        h_round = M.case_rounding(t.output(y, np), y) + M.case_rounding(s.output(yh, np), yh)
+        ok = _holds(fy, y, y_round) & _holds(fyh, yh, yh_round) & _holds(diff, dnum, h_round)
         with np.errstate(invalid="ignore"):
             lo, hi = fy.lower(), fy.upper()
             room = np.minimum(lo - X_low, X_high - hi)

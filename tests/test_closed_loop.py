@@ -220,6 +220,11 @@ def test_a_case_whose_code_branches_is_not_bounded():
     assert bad.all() and np.isnan(md).all()
     mb, mc, md, bad = S.margins(p, c, hw, honest(x, k, np), yh, z, z)
     assert not bad.any() and np.isfinite(md).all()
+    # The same for an output map that answers differently on forms.
+    out = p.target.output_fn
+    t2 = dataclasses.replace(p.target, output_fn=lambda v, xp: out(v, xp) if xp is np else out(v, xp) + 0.01)
+    mb, mc, md, bad = S.margins(dataclasses.replace(p, target=t2), c, hw, honest(x, k, np), yh, z, z)
+    assert bad.all() and np.isnan(mc).all()
 
 
 def _build_pendulum(tmp_path, **kw):
