@@ -2,7 +2,8 @@
 
 For each shipped certificate and an epsilon sweep over the demo networks, the manifest is rewritten
 with root steps and minimum steps (the finest leaf the refinement may reach), split weights are
-measured as nsr-train measures them, and four runs are timed on all cores:
+measured as nsr-train measures them (for the interval and linear runs with the linear level, for the
+closed-loop run with its own), and four runs are timed on all cores:
 
 * uniform: ``--refine off`` on a grid whose step is the minimum step (skipped above --uniform-max
   pairs: the cover's upper bound is printed instead);
@@ -48,9 +49,12 @@ CONFIGS = [
 ]
 
 
-def manifest_for(folder: Path, out: Path, eps, step: float | None, fine: float | None, uniform: bool) -> Path:
-    """The example's manifest with epsilon, root steps (and minimum steps, weights) replaced; with
-    ``step`` None the example's own grid (its minimum steps as the uniform step when ``uniform``)."""
+def manifest_for(
+    folder: Path, out: Path, eps, step: float | None, fine: float | None, uniform: bool, bounds: str = "closed-loop"
+) -> Path:
+    """The example's manifest with epsilon, root steps (and minimum steps, weights measured at the
+    ``bounds`` level) replaced; with ``step`` None the example's own grid (its minimum steps as the
+    uniform step when ``uniform``)."""
     doc = json.loads((folder / "manifest.json").read_text())
     if step is None:
         g = doc["grid"]
@@ -72,7 +76,7 @@ def manifest_for(folder: Path, out: Path, eps, step: float | None, fine: float |
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out, doc)
     if fine is not None:
-        write_split_weights(folder / "model.onnx", out)
+        write_split_weights(folder / "model.onnx", out, bounds)
     return out
 
 
@@ -104,6 +108,9 @@ def main() -> None:
         model = folder / "model.onnx"
         uni = manifest_for(folder, tmp / label / "uniform.json", eps, fine, None, True)
         ada = manifest_for(folder, tmp / label / "adaptive.json", eps, step, fine, False)
+        # Weights measured where splitting matters for that level: the closed loop decides most root
+        # leaves at once, so the interval and linear runs get weights measured with the linear level.
+        ada_lin = manifest_for(folder, tmp / label / "adaptive-linear.json", eps, step, fine, False, "linear")
         if fine is None:
             fine = json.loads(ada.read_text())["grid"]["min_state_step"]
             step = json.loads(ada.read_text())["grid"]["state_step"]
@@ -119,7 +126,7 @@ def main() -> None:
             if only and bounds != "closed-loop":
                 cells.append("not run | - | -")
                 continue
-            counts, wall, verdict = timed(model, ada, bounds=bounds)
+            counts, wall, verdict = timed(model, ada if bounds == "closed-loop" else ada_lin, bounds=bounds)
             cells.append(f"{counts['evaluations']:,} | {wall:.1f} | {verdict}")
         best = counts["evaluations"]
         ratio = f"{n_u / best:.1f}" if n_u else "-"

@@ -478,9 +478,9 @@ def split_weights(p) -> list[float]:
     return [float(f"{w:.6g}") for w in measure_split_weights(p)]
 
 
-def write_split_weights(model, manifest) -> list[float]:
-    """Measure the split weights of a certificate on disk and write them into its manifest's
-    ``grid.split_weights`` (atomically), as nsr-train's export does; returns them."""
+def write_split_weights(model, manifest, bounds: str = "closed-loop") -> list[float]:
+    """Measure the split weights of a certificate on disk (with the bounds of level ``bounds``) and write
+    them into its manifest's ``grid.split_weights`` (atomically), as nsr-train's export does."""
     import json
     from pathlib import Path
 
@@ -490,7 +490,7 @@ def write_split_weights(model, manifest) -> list[float]:
     from formats.files import write_json_atomic
 
     loaded = load(model, manifest)
-    weights = split_weights(plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True))
+    weights = split_weights(plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True, bounds))
     doc = json.loads(Path(manifest).read_text())
     doc["grid"]["split_weights"] = weights
     write_json_atomic(Path(manifest), doc)

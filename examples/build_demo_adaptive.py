@@ -2,9 +2,10 @@
 with adaptive cells. No training: the same model.onnx, a manifest with root steps 0.02, minimum steps
 0.0025 and split weights measured by ``certifier.refine.measure_split_weights`` (as nsr-train does).
 
-The adaptive check passes with about 2.7 M evaluations in about 25 s on 2 cores (``.ci/run`` gates it);
-the uniform root grid fails, and the uniform grid at the minimum step passes only with 467 M pairs, above
-the default --max-pairs (README "Figures").
+With the closed-loop successor bounds (``--bounds closed-loop``, the default) the root cells pass without
+a split (192,000 evaluations, about 10 s on 2 cores; ``.ci/run`` gates it); the lower bound levels need
+splitting (README "Figures"); the uniform root grid (``--refine off``) fails, and the uniform grid at the
+minimum step passes only with 467 M pairs, above the default --max-pairs.
 
 python examples/build_demo_adaptive.py [OUT_DIR]
 """
