@@ -377,7 +377,10 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     tree.wins.c.lipschitz += int((mc >= 0).sum())
     if ref.closed_loop:  # still failing: the successors bounded through the closed loop
         fails = ~((mb >= 0) & (mc >= 0) & (md > 0))
-        cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d)[0]
+        # Only rows whose radius-free margins pass at the centre: the closed loop bounds sets that hold
+        # the centre's successor, so it cannot pass the others (skipping them only saves work).
+        hopeful = (ev.room >= dl) & (ev.err <= p.eps - dl) & (ev.zy > dl)
+        cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d & hopeful)[0]
         if len(cl):
             cb, cc, cd, bad = successors.margins(p, c[cl], hw[cl], y[cl], yh[cl], y_round[cl], yh_round[cl])
             tree.mismatch += int(bad.sum())

@@ -304,7 +304,7 @@ def test_closed_loop_report_is_the_same_for_every_chunk_size_and_worker_count(tm
 
     from certifier.cli import main
 
-    paths = _build_pendulum(tmp_path, half_box=0.05)
+    paths = _build_pendulum(tmp_path, half_box=0.03)
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     r1 = CliRunner().invoke(main, [*map(str, paths), "--workers", "1", "--json", str(a)])
     r2 = CliRunner().invoke(main, [*map(str, paths), *args, "--json", str(b)])

@@ -94,8 +94,12 @@ CASES = {
 }
 
 
-def status(paths, check, refine: bool = False):
-    out = run(load(*paths), Options(workers=1, refine=refine))
+def status(paths, check, refine: bool = False, bounds: str = "linear"):
+    """(the check passed, the verdict) for --refine on/off; with refinement at the ``bounds`` level: the
+    leaf terms below belong to the Lipschitz, interval and linear bounds, so they are tested at the
+    linear level (the closed loop proves several of these planted certificates true: see
+    ``test_uniform_planted_bugs_still_fail_with_refinement_unless_true``)."""
+    out = run(load(*paths), Options(workers=1, refine=refine, bounds=bounds))
     return next(c.passed for c in out.checks if c.name == check), out.passed
 
 
@@ -196,14 +200,20 @@ def test_dropping_a_leaf_term_lets_a_planted_bug_through(tmp_path, monkeypatch, 
 
 def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path):
     """Every uniform planted certificate is run with --refine on too: those that are false somewhere
-    (the slab, the float32 K, the float64 z, the output and exemption radii, C0, C2) still fail; the
-    ones the interval bounds prove are true (checked by dense sampling in ``test_true_planted...``)."""
+    (the slab, the float32 K, the float64 z, the exemption radius, C0, C2) still fail; the ones the
+    interval, linear and closed-loop bounds prove are true (dense sampling in ``test_true_planted...``)."""
+    # Proven with the default (closed-loop) level: the planted certificates that are true. The interval
+    # and linear levels prove the first five; the closed loop also the two output-radius ones (e' = 0
+    # exactly: the interface cancels). Each is checked true by dense sampling below.
     proven = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
+    proven |= {"L_uh rho", "C3 (c) L_h rho + L_hh rho_hat"}
+    got = set()
     for term, (_fn, _weak, planted, check) in CASES.items():
         d = tmp_path / term.replace(" ", "_").replace("/", "_")
         paths = build_linear(d, **(_narrow_boxes() if planted == "narrow" else planted))
-        passed = status(paths, check, refine=True)[1]
-        assert passed is (term in proven), term
+        if status(paths, check, refine=True, bounds="closed-loop")[1]:
+            got.add(term)
+    assert got == proven
 
 
 def test_true_planted_certificates_hold_on_dense_samples():
@@ -215,7 +225,7 @@ def test_true_planted_certificates_hold_on_dense_samples():
 
     pair = cases.load("linear")
     t, s = pair.target, pair.source
-    for eps, bugs in ((0.061, dict(clamp_to=2.54)), (0.1, {})):
+    for eps, bugs in ((0.061, dict(clamp_to=2.54)), (0.1, {}), (0.0485, {}), (0.04, {})):
         z, k = reference_networks(**bugs)
         rng = np.random.default_rng(0)
         n = 2_000_000
@@ -248,6 +258,9 @@ def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypa
     )
     for refine in (False, True):
         assert status(paths, "C3", refine) == (False, False)
+    # The certificate is true in exact arithmetic (e' = 0): the closed loop, which bounds the exact
+    # functions with its own rounding analysis, proves it; the float64 path cannot.
+    assert status(paths, "C3", True, "closed-loop")[0] is True
     monkeypatch.setattr(M, "case_rounding", lambda *a: np.zeros(len(a[0])))
     assert status(paths, "C3")[0] is True
     assert status(paths, "C3", True)[0] is True
