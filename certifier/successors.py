@@ -135,8 +135,9 @@ def margins(p, c, hw, y, yh, y_round, yh_round):
         except Exception:  # noqa: BLE001 - the probe passed; a later failure only withholds the bound
             return nan, nan, nan, np.ones(len(c))
         with np.errstate(all="ignore"):
-            dnum = t.output(y, np) - s.output(yh, np)
-        h_round = M.case_rounding(t.output(y, np), y) + M.case_rounding(s.output(yh, np), yh)
+            hy, hyh = t.output(y, np), s.output(yh, np)
+            dnum = hy - hyh
+        h_round = M.case_rounding(hy, y) + M.case_rounding(hyh, yh)
         ok = _holds(fy, y, y_round) & _holds(fyh, yh, yh_round) & _holds(diff, dnum, h_round)
         with np.errstate(invalid="ignore"):
             lo, hi = fy.lower(), fy.upper()
