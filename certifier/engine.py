@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable
@@ -259,6 +260,24 @@ def payload_of(loaded: Loaded, p: Problem) -> Payload:
     )
 
 
+def fail_c1_on_form_miss(c1: CheckResult, merged: StepResult) -> None:
+    """The closed loop's audit found the case's own f, f_hat or h - h_hat outside its affine forms at a
+    point of a leaf: the case computes another function under forms than under numpy, so it is not one
+    system and C1 fails, naming the function and the point (those rows got no closed-loop bound)."""
+    tree = merged.tree
+    if tree is None or tree.form_miss is None:
+        return
+    miss = tree.form_miss
+    how = "is not finite" if not math.isfinite(miss.excess) else f"lies {miss.excess!r} outside"
+    c1.passed = False
+    c1.reasons.append(
+        f"the case's {miss.function} evaluated with numpy at (x, x_hat, u_hat) = {list(miss.point)!r} {how} "
+        f"the enclosure that the same code computes on affine forms there ({tree.mismatch:,} leaf row(s) in "
+        "all): the case's code is not one function under numpy and under forms"
+    )
+    c1.details["closed_loop_audit"] = {"rows": tree.mismatch, "worst": miss.to_json()}
+
+
 def run(
     loaded: Loaded,
     opts: Options,
@@ -335,6 +354,7 @@ def run(
         if ckpt:
             ckpt.close()
     out.checks.append(c3_result(merged, p.refine))
+    fail_c1_on_form_miss(c1, merged)
     if merged.tree is not None:  # memory held at once: depends on the chunk size, so meta only
         out.backend["peak_leaves"] = merged.tree.peak_leaves
     out.elapsed = time.perf_counter() - t0

@@ -298,13 +298,17 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     exrad = M.exemption_radius(p, rhoh)
     exempt = np.isfinite(yh_mag) & (beyond > exrad + yh_round + M.arithmetic(beyond, exrad, yh_mag, S_mag))
     tree.wins.exempt.lipschitz += int(exempt.sum())
+    # Rows where the audit found the case's code outside its forms: C1 fails; they are final (never split:
+    # finer leaves of a case that is not one function would only find the same).
+    distrust = np.zeros(len(c), dtype=bool)
     if ref.closed_loop:  # the source successor's whole range, by affine arithmetic, where the box does not decide
         cand = np.nonzero(~exempt & np.isfinite(yh_mag) & (beyond > 0))[0]
         if len(cand):
-            ex, bad = successors.source_exempt(p, c[cand], hw[cand], yh[cand], yh_round[cand])
+            ex, audit = successors.source_exempt(p, c[cand], hw[cand])
             exempt[cand[ex]] = True
             tree.wins.exempt.closed_loop += int(ex.sum())
-            tree.mismatch += int(bad.sum())
+            tree.note_audit(audit)
+            distrust[cand[audit.miss]] = True
     st.exempt += int(exempt.sum())
     st.pairs += int(exempt.sum())
     tree.finish(lvl[exempt])
@@ -314,7 +318,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
         return None
     c, hw, x, xh, uh, k, y, yh = c[L], hw[L], x[L], xh[L], uh[L], k[L], y[L], yh[L]
     rx, rxh, ru, y_round, yh_round = rx[L], rxh[L], ru[L], y_round[L], yh_round[L]
-    lvl, li, depth, zc, cerr = lvl[L], li[L], depth[L], zc[L], cerr[L]
+    lvl, li, depth, zc, cerr, distrust = lvl[L], li[L], depth[L], zc[L], cerr[L], distrust[L]
     ev = _Pair(p, x, k, y, yh, y_round, yh_round)
     # kappa from K's Lipschitz bound first; K's interval range only where a margin then fails.
     kappa = M.leaf_kappa_lipschitz(p, rx, rxh, ru)
@@ -382,8 +386,9 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
         hopeful = (ev.room >= dl) & (ev.err <= p.eps - dl) & (ev.zy > dl)
         cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d & hopeful)[0]
         if len(cl):
-            cb, cc, cd, bad = successors.margins(p, c[cl], hw[cl], y[cl], yh[cl], y_round[cl], yh_round[cl])
-            tree.mismatch += int(bad.sum())
+            cb, cc, cd, audit = successors.margins(p, c[cl], hw[cl])
+            tree.note_audit(audit)
+            distrust[cl[audit.miss]] = True
             for w, m, new, ok in ((tree.wins.b, mb, cb, 0), (tree.wins.c, mc, cc, 0), (dw, md, cd, 1)):
                 old_pass = (m[cl] > 0) if ok else (m[cl] >= 0)
                 merged_m = np.fmax(m[cl], new)
@@ -396,7 +401,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     failed = {"b_domain": ~(mb >= 0), "c_output": ~(mc >= 0), "d_relation": ~(md > 0)}
     nonfinite = ~np.isfinite(mb) | ~np.isfinite(mc) | ~np.isfinite(md)
     any_fail = failed["b_domain"] | failed["c_output"] | failed["d_relation"]
-    inconclusive = any_fail & ~any_viol & ~nonfinite
+    inconclusive = any_fail & ~any_viol & ~nonfinite & ~distrust
     times = _halvings(
         p,
         rx[inconclusive],

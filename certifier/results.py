@@ -82,6 +82,34 @@ class Tally:
         return Tally(int(obj["failed"]), int(obj["violated"]), float(obj["min_margin"]), worst)
 
 
+@dataclass(frozen=True)
+class FormMiss:
+    """A point of a leaf where the case's float64 code left the closed-loop form of one of its functions
+    (``certifier.successors``' audit): the case computes another function under affine forms. Any such
+    point fails C1; the worst one is reported (largest gap, non-finite values first, ties by the point)."""
+
+    function: str  # "f", "f_hat" or "h - h_hat"
+    point: tuple[float, ...]  # (x, x_hat, u_hat)
+    excess: float  # how far outside the enclosure and its allowance (inf: a non-finite value)
+
+    def rank(self) -> tuple:
+        return (-self.excess, self.point, self.function)
+
+    def worse(self, other: FormMiss | None) -> FormMiss:
+        return self if other is None or self.rank() <= other.rank() else other
+
+    def to_json(self) -> dict:
+        excess = self.excess if math.isfinite(self.excess) else None  # None: a non-finite value of the case
+        return {"function": self.function, "point": list(self.point), "excess": excess}
+
+    @staticmethod
+    def from_json(obj: dict | None) -> FormMiss | None:
+        if obj is None:
+            return None
+        excess = math.inf if obj["excess"] is None else float(obj["excess"])
+        return FormMiss(str(obj["function"]), tuple(float(v) for v in obj["point"]), excess)
+
+
 BOUNDS = ("lipschitz", "interval", "linear", "closed_loop")
 
 
@@ -139,7 +167,20 @@ class TreeStats:
     max_levels: tuple[int, ...] = ()  # per dimension, the most halvings of a final leaf
     peak_leaves: int = 0  # leaves held at once (memory), at most
     wins: BoundWins = field(default_factory=BoundWins)
-    mismatch: int = 0  # rows whose closed-loop forms did not hold the case's own f at the centre (no bound)
+    mismatch: int = 0  # rows where the audit found the case's own f outside its closed-loop forms (no bound)
+    form_miss: FormMiss | None = None  # the worst such point: C1 fails
+
+    def note_audit(self, audit) -> None:
+        """Count the rows of a ``successors.Audit`` that missed and keep the worst point."""
+        import numpy as np
+
+        from certifier.successors import FUNCTIONS
+
+        rows = np.nonzero(audit.miss)[0]
+        self.mismatch += len(rows)
+        for i in rows:
+            miss = FormMiss(FUNCTIONS[int(audit.function[i])], tuple(audit.point[i].tolist()), float(audit.excess[i]))
+            self.form_miss = miss.worse(self.form_miss)
 
     def finish(self, lvl) -> None:
         """Count final leaves with these levels (rows of per-dimension halvings)."""
@@ -171,6 +212,7 @@ class TreeStats:
             max(self.peak_leaves, other.peak_leaves),
             self.wins + other.wins,
             self.mismatch + other.mismatch,
+            other.form_miss if self.form_miss is None else self.form_miss.worse(other.form_miss),
         )
 
     def to_json(self) -> dict:
@@ -185,6 +227,7 @@ class TreeStats:
             "peak_leaves": self.peak_leaves,
             "wins": self.wins.to_json(),
             "closed_loop_mismatch": self.mismatch,
+            "closed_loop_miss": None if self.form_miss is None else self.form_miss.to_json(),
         }
 
     @staticmethod
@@ -200,6 +243,7 @@ class TreeStats:
             int(obj["peak_leaves"]),
             BoundWins.from_json(obj["wins"]),
             int(obj.get("closed_loop_mismatch", 0)),
+            FormMiss.from_json(obj.get("closed_loop_miss")),
         )
 
 

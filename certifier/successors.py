@@ -18,15 +18,21 @@ successor (f(x, u), f_hat(x_hat, u_hat)) of the leaf for every u the deployed K 
 
 each a sound bound on the same exact quantity the Lipschitz margin bounds, taken where tighter.
 A case whose code affine arithmetic does not model (``affine.Unsupported``) simply gets none of this.
-At every leaf's centre the forms must hold nsr's own float64 evaluation of f, f_hat and h - h_hat at the
-centre's successors (within their case-rounding allowances): a row where they do not is counted as a
-mismatch and gets no closed-loop bound.
+The forms are audited where they are used, as the declared constants are: at a fixed set of points of
+every leaf whose closed-loop bounds are computed (its centre, four pulled-in corners and eight Halton
+points, the same in every leaf's own coordinates: :func:`audit_noise`), nsr's own float64 f, f_hat and
+h - h_hat (K evaluated in float64 at the point) must lie inside the forms' enclosures at that point,
+within their case-rounding allowances. A row where they do not gets no closed-loop bound, and the worst
+such point fails C1 (a case whose code computes another function under forms is not one function).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
+from cases.system import closed_loop_step
 from certifier import affine
 from certifier import margins as M
 from certifier.affine import Form
@@ -84,61 +90,192 @@ def _forms(p, c: np.ndarray, hw: np.ndarray) -> tuple[Form, Form, Form]:
     return u, y, yh
 
 
-def _holds(f: Form, value: np.ndarray, allow: np.ndarray) -> np.ndarray:
-    """Per row: the form at the centre (noise 0) holds ``value`` up to ``allow`` (case rounding)."""
-    r = up(f.e + allow[:, None] + M.arithmetic(f.c, value, f.e))
-    with np.errstate(invalid="ignore"):
-        return np.all(np.abs(value - f.c) <= r, axis=1)
+HALTON_BASES_FIRST = 3  # Halton bases are the primes from 3 on: no audit coordinate is a dyadic fraction
+PULL_IN = 1.0 - 2.0**-10  # corners pulled into the leaf, so a rounded point never leaves it
+CORNERS = 4
+HALTON = 8
 
 
-def source_exempt(p, c, hw, yh, yh_round) -> tuple[np.ndarray, np.ndarray]:
-    """(exempt, mismatch) per row: every source successor of the leaf misses X_hat by more than delta
-    (the form's range beyond a face), and rows whose form does not hold the centre's f_hat."""
+def _primes(count: int, first: int) -> list[int]:
+    out, n = [], first
+    while len(out) < count:
+        if all(n % p for p in range(2, int(n**0.5) + 1)):
+            out.append(n)
+        n += 1
+    return out
+
+
+def _halton(index: int, base: int) -> float:
+    """The radical inverse of ``index`` in ``base``, as one correctly rounded division (the same everywhere)."""
+    num, den = 0, 1
+    while index:
+        index, digit = divmod(index, base)
+        num, den = num * base + digit, den * base
+    return num / den
+
+
+def audit_noise(d: int) -> np.ndarray:
+    """The audit points of a leaf in its noise coordinates (rows in [-1, 1]^d): the centre, four corners
+    (all +, all -, alternating from + and from -) pulled in by 2^-10, and Halton points 1..8 in the prime
+    bases from 3 (non-dyadic: none sits on a centre or edge of the leaf's own subdivisions). The same on
+    every machine (integer arithmetic and one correctly rounded division per coordinate)."""
+    alt = np.where(np.arange(d) % 2 == 0, 1.0, -1.0)
+    corners = np.stack([np.ones(d), -np.ones(d), alt, -alt]) * PULL_IN
+    bases = _primes(d, HALTON_BASES_FIRST)
+    halton = np.array([[2.0 * _halton(j, b) - 1.0 for b in bases] for j in range(1, HALTON + 1)])
+    return np.vstack([np.zeros((1, d)), corners, halton])  # Halton points lie in [-7/9, 7/9]: inside
+
+
+FUNCTIONS = ("f", "f_hat", "h - h_hat")  # what a miss names: index 0, 1, 2
+
+
+def _points(c: np.ndarray, hw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points, noise, noise uncertainty): per row of ``c``, ``hw`` (N, D) and audit point j, the point
+    v = c + hw * noise (rows j-major: (P * N, D)), the noise used (a dimension too thin to resolve in float64
+    keeps the centre's coordinate) and a bound on |noise of the computed v - noise| from its rounding."""
+    eps = audit_noise(c.shape[1])  # (P, D)
+    thin = hw <= 2.0**-30 * np.abs(c)
+    noise = np.where(thin[None], 0.0, eps[:, None, :])  # (P, N, D)
+    v = c[None] + hw[None] * noise
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fuzz = np.where(noise == 0.0, 0.0, 4 * affine.U * (np.abs(v) + hw[None]) / hw[None])
+    return v.reshape(-1, c.shape[1]), noise, fuzz
+
+
+def _at(f: Form, noise: np.ndarray, fuzz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, radius) of the form's set at noise points ``noise`` (P, N, k): c + g . noise, within its
+    remainder, the noise's own uncertainty and the rounding of that dot product."""
+    g = f.g  # (N, S, k)
+    centre = f.c[None] + np.einsum("nsk,pnk->pns", g, noise)
+    ag = np.abs(g)
+    mag = np.abs(f.c)[None] + np.einsum("nsk,pnk->pns", ag, np.abs(noise))
+    rad = f.e[None] + np.einsum("nsk,pnk->pns", ag, fuzz) + affine._gamma(f.k + 2) * mag
+    return centre, affine._up(rad)
+
+
+def _misses(f: Form, value: np.ndarray, allow: np.ndarray, noise, fuzz) -> np.ndarray:
+    """Per (point, row): how far ``value`` (P * N, S) lies outside the form's set at the point, beyond the
+    allowance (P * N,); > 0 is a miss, +inf a non-finite value. NaN never hides a miss."""
+    centre, rad = _at(f, noise, fuzz)
+    P, N = noise.shape[:2]
+    value = value.reshape(P, N, -1)
+    allow = allow.reshape(P, N, 1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        gap = np.abs(value - centre) - up(rad + allow + M.arithmetic(centre, value, rad))
+        gap = np.where(np.isfinite(value), gap, np.inf)
+    return np.max(gap, axis=2)
+
+
+@dataclass
+class Audit:
+    """Per row: whether the case's float64 code left its forms at some audit point, and the worst such
+    point (which function, by how much, where)."""
+
+    miss: np.ndarray  # bool (N,)
+    excess: np.ndarray  # (N,) the largest gap (+inf: a non-finite value), -inf where no point was audited
+    function: np.ndarray  # (N,) index into FUNCTIONS of that gap
+    point: np.ndarray  # (N, D) the point of that gap
+
+    @staticmethod
+    def none(n: int, d: int) -> Audit:
+        return Audit(np.zeros(n, bool), np.full(n, -np.inf), np.zeros(n, np.int64), np.zeros((n, d)))
+
+    @staticmethod
+    def of(gaps: list[np.ndarray], points: np.ndarray, rows: np.ndarray) -> Audit:
+        """From per-function gaps (P, N) at ``points`` (P * N, D), audited on rows where ``rows`` holds."""
+        G = np.stack(gaps)  # (F, P, N)
+        F, P, N = G.shape
+        G = np.where(rows[None, None, :], G, -np.inf)
+        flat = G.transpose(2, 0, 1).reshape(N, F * P)
+        best = np.argmax(flat, axis=1)  # the first of equal gaps: deterministic
+        excess = flat[np.arange(N), best]
+        fn, pt = np.divmod(best, P)
+        point = points.reshape(P, N, -1)[pt, np.arange(N)]
+        return Audit(excess > 0, excess, fn, point)
+
+
+def _audited_forms(p, c: np.ndarray, hw: np.ndarray, source_only: bool = False):
+    """The forms (u, y, y_hat, h(y) - h_hat(y_hat)) over the leaves with centres ``c`` and half-widths
+    ``hw``, with the audit's gaps of f, f_hat and h - h_hat at the audit points (for :meth:`Audit.of`;
+    with ``source_only`` only y_hat's form and gap, f's gap -inf)."""
     n, nh = p.target.n, p.source.n
     ns = n + nh
+    t, s = p.target, p.source
+    pts, noise, fuzz = _points(c, hw)
+    with np.errstate(all="ignore"):
+        if source_only:
+            v = Form.box(c, hw)
+            fyh = _as_form(s.step(v[:, n:ns], v[:, ns:], affine.xp), v, (len(c), nh))
+            yh = s.step(pts[:, n:ns], pts[:, ns:], np)
+            gaps = [_misses(fyh, yh, M.case_rounding(yh, pts[:, n:ns], pts[:, ns:]), noise, fuzz)]
+            gaps = [np.full_like(gaps[0], -np.inf), gaps[0]]
+            return (None, None, fyh, None), gaps, pts
+        fu, fy, fyh = _forms(p, c, hw)
+        diff = _as_form(t.output(fy, affine.xp), fy, (len(c), t.l)) - _as_form(
+            s.output(fyh, affine.xp), fyh, (len(c), s.l)
+        )
+        k, y, yh = closed_loop_step(t, s, p.interface, pts[:, :n], pts[:, n:ns], pts[:, ns:])
+        y_round = M.case_rounding(y, pts[:, :n], k)
+        yh_round = M.case_rounding(yh, pts[:, n:ns], pts[:, ns:])
+        hy, hyh = t.output(y, np), s.output(yh, np)
+        # h at the computed successors: within L_h c(y) of h at the exact ones, plus h's own rounding
+        h_round = (
+            M.case_rounding(hy, y) + M.case_rounding(hyh, yh) + up(t.lipschitz.h * y_round + s.lipschitz.h * yh_round)
+        )
+        gaps = [
+            _misses(fy, y, y_round, noise, fuzz),
+            _misses(fyh, yh, yh_round, noise, fuzz),
+            _misses(diff, hy - hyh, h_round, noise, fuzz),
+        ]
+    return (fu, fy, fyh, diff), gaps, pts
+
+
+def _audit_arrays(a: Audit) -> tuple[np.ndarray, ...]:
+    return a.miss.astype(float), a.excess, a.function.astype(float), a.point
+
+
+def _audit_from(miss, excess, function, point) -> Audit:
+    return Audit(miss > 0, excess, function.astype(np.int64), point)
+
+
+def source_exempt(p, c, hw) -> tuple[np.ndarray, Audit]:
+    """(exempt, audit) per row: every source successor of the leaf misses X_hat by more than delta (the
+    form's range beyond a face), and the audit of the form of f_hat (a row that misses is not exempt)."""
     S_low, S_high = p.source.states.low, p.source.states.high
     dl = M.delta(p)
+    d = c.shape[1]
 
-    def one(c, hw, yh, yh_round):
+    def one(c, hw):
         try:
-            with np.errstate(all="ignore"):
-                v = Form.box(c, hw)
-                f = _as_form(p.source.step(v[:, n:ns], v[:, ns:], affine.xp), v, (len(c), nh))
+            (_, _, f, _), gaps, pts = _audited_forms(p, c, hw, source_only=True)
         except Exception:  # noqa: BLE001 - the probe passed; a later failure only withholds the bound
-            return np.zeros(len(c)), np.ones(len(c))
+            return (np.zeros(len(c)), *_audit_arrays(Audit.none(len(c), d)))
         lo, hi = f.lower(), f.upper()
         gap = np.maximum(S_low - hi, lo - S_high)
         beyond = row_max(gap - dl - M.arithmetic(gap, dl, S_low, S_high))
-        ok = _holds(f, yh, yh_round)
-        return (ok & (beyond > 0)).astype(float), (~ok).astype(float)
+        used = beyond > 0
+        audit = Audit.of(gaps, pts, used)
+        return ((used & ~audit.miss).astype(float), *_audit_arrays(audit))
 
     if len(c) == 0:
-        return np.zeros(0, bool), np.zeros(0, bool)
-    ex, bad = blocked(one, c, hw, yh, yh_round)
-    return ex > 0, bad > 0
+        return np.zeros(0, bool), Audit.none(0, d)
+    ex, *rest = blocked(one, c, hw)
+    return ex > 0, _audit_from(*rest)
 
 
-def margins(p, c, hw, y, yh, y_round, yh_round):
-    """(mb, mc, md, mismatch) per row from the closed-loop successor forms (NaN where not bounded)."""
+def margins(p, c, hw):
+    """(mb, mc, md, audit) per row from the closed-loop successor forms (NaN where not bounded: the forms
+    could not be evaluated, a margin is not finite, or the audit found the case's code outside them)."""
     X_low, X_high = p.target.states.low, p.target.states.high
-    t, s = p.target, p.source
     dl = M.delta(p)
+    d = c.shape[1]
 
-    def one(c, hw, y, yh, y_round, yh_round):
+    def one(c, hw):
         nan = np.full(len(c), np.nan)
         try:
-            _, fy, fyh = _forms(p, c, hw)
-            with np.errstate(all="ignore"):
-                diff = _as_form(t.output(fy, affine.xp), fy, (len(c), t.l)) - _as_form(
-                    s.output(fyh, affine.xp), fyh, (len(c), s.l)
-                )
+            (_, fy, fyh, diff), gaps, pts = _audited_forms(p, c, hw)
         except Exception:  # noqa: BLE001 - the probe passed; a later failure only withholds the bound
-            return nan, nan, nan, np.ones(len(c))
-        with np.errstate(all="ignore"):
-            hy, hyh = t.output(y, np), s.output(yh, np)
-            dnum = hy - hyh
-        h_round = M.case_rounding(hy, y) + M.case_rounding(hyh, yh)
-        ok = _holds(fy, y, y_round) & _holds(fyh, yh, yh_round) & _holds(diff, dnum, h_round)
+            return (nan, nan, nan, *_audit_arrays(Audit.none(len(c), d)))
         with np.errstate(invalid="ignore"):
             lo, hi = fy.lower(), fy.upper()
             room = np.minimum(lo - X_low, X_high - hi)
@@ -148,14 +285,21 @@ def margins(p, c, hw, y, yh, y_round, yh_round):
             mc = p.eps - dl - err - M.arithmetic(p.eps, dl, err)
             zlo = linear_lower_form(p.z, affine.concatenate([fy, fyh], axis=1))
             md = zlo - dl - M.arithmetic(zlo, dl)
-        keep = ok & np.isfinite(mb) & np.isfinite(mc) & np.isfinite(md)
-        return np.where(keep, mb, np.nan), np.where(keep, mc, np.nan), np.where(keep, md, np.nan), (~ok).astype(float)
+        finite = np.isfinite(mb) & np.isfinite(mc) & np.isfinite(md)
+        audit = Audit.of(gaps, pts, finite)
+        keep = finite & ~audit.miss
+        return (
+            np.where(keep, mb, np.nan),
+            np.where(keep, mc, np.nan),
+            np.where(keep, md, np.nan),
+            *_audit_arrays(audit),
+        )
 
     if len(c) == 0:
         e = np.zeros(0)
-        return e, e, e, np.zeros(0, bool)
-    mb, mc, md, bad = blocked(one, c, hw, y, yh, y_round, yh_round)
-    return mb, mc, md, bad > 0
+        return e, e, e, Audit.none(0, d)
+    mb, mc, md, *rest = blocked(one, c, hw)
+    return mb, mc, md, _audit_from(*rest)
 
 
-__all__ = ["available", "margins", "source_exempt"]
+__all__ = ["FUNCTIONS", "Audit", "audit_noise", "available", "margins", "source_exempt"]

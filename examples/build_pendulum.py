@@ -25,16 +25,23 @@ HERE = Path(__file__).resolve().parent
 
 
 def build(
-    out_dir: str | Path, *, half_box: float | None = None, levels: int = 4, weights: bool = True, **bugs
+    out_dir: str | Path,
+    *,
+    half_box: float | None = None,
+    levels: int = 4,
+    weights: bool = True,
+    case: str = "pendulum",
+    **bugs,
 ) -> tuple[Path, Path]:
     """Write the certificate; ``half_box`` H sets the source box [-H, H]^2 (default 0.25, at most the
     case's 0.5; the target's box is [-H - 0.1, H + 0.1] x [-H - 0.95, H + 0.95]; below 0.25 both
     initial sets shrink to [-0.8 H, 0.8 H]^2), ``levels`` the halvings allowed per dimension (the case's
-    minimum steps are 4 levels below its roots), ``bugs`` go to ``reference_networks`` (the tests plant bugs this way)."""
+    minimum steps are 4 levels below its roots), ``case`` the pair's reference (the tests plant variants of
+    the pendulum's dynamics this way), ``bugs`` go to ``reference_networks`` (and planted networks)."""
     from certifier.refine import write_split_weights
     from formats.certificate import system_spec
 
-    pair = cases.load("pendulum")
+    pair = cases.load(case)
     z, k = reference_networks(**bugs)
     d = pair.defaults
     target, source = system_spec(pair.target), system_spec(pair.source)

@@ -197,8 +197,9 @@ def test_closed_loop_successors_hold_every_sampled_successor(case):
 
 
 def test_a_case_whose_code_branches_is_not_bounded():
-    """A step that takes another branch for other array modules is caught at the centres: its rows get
-    no closed-loop bound (counted as mismatches), never a bound of a different function."""
+    """A step that takes another branch for other array modules is caught by the audit (at the centre
+    already): its rows get no closed-loop bound and the worst miss names the function, never a bound of
+    a different function."""
     import dataclasses
 
     p = _problem("pendulum")
@@ -212,19 +213,15 @@ def test_a_case_whose_code_branches_is_not_bounded():
     p2 = dataclasses.replace(p, target=t)
     c = np.array([[0.1, 0.2, 0.1, 0.2, 0.0]])
     hw = np.full_like(c, 0.01)
-    x, xh, uh = c[:, :2], c[:, 2:4], c[:, 4:]
-    k = p.k.forward(c)
-    y, yh = t.step(x, k, np), p.source.step(xh, uh, np)
-    z = np.zeros(1)
-    mb, mc, md, bad = S.margins(p2, c, hw, y, yh, z, z)
-    assert bad.all() and np.isnan(md).all()
-    mb, mc, md, bad = S.margins(p, c, hw, honest(x, k, np), yh, z, z)
-    assert not bad.any() and np.isfinite(md).all()
+    mb, mc, md, audit = S.margins(p2, c, hw)
+    assert audit.miss.all() and np.isnan(md).all() and S.FUNCTIONS[audit.function[0]] == "f"
+    mb, mc, md, audit = S.margins(p, c, hw)
+    assert not audit.miss.any() and np.isfinite(md).all()
     # The same for an output map that answers differently on forms.
     out = p.target.output_fn
     t2 = dataclasses.replace(p.target, output_fn=lambda v, xp: out(v, xp) if xp is np else out(v, xp) + 0.01)
-    mb, mc, md, bad = S.margins(dataclasses.replace(p, target=t2), c, hw, honest(x, k, np), yh, z, z)
-    assert bad.all() and np.isnan(mc).all()
+    mb, mc, md, audit = S.margins(dataclasses.replace(p, target=t2), c, hw)
+    assert audit.miss.all() and np.isnan(mc).all() and S.FUNCTIONS[audit.function[0]] == "h - h_hat"
 
 
 def _build_pendulum(tmp_path, **kw):
@@ -326,9 +323,8 @@ def test_closed_loop_exemption_only_when_every_source_successor_leaves():
     c = rng.uniform(lo, hi, size=(4000, lo.size))
     c[:, n : n + nh] = rng.uniform(0.35, 0.5, size=(4000, nh)) * rng.choice([-1, 1], size=(4000, 1))
     hw = rng.uniform(0.001, 0.03, size=(4000, lo.size))
-    yh = s.step(c[:, n : n + nh], c[:, n + nh :], np)
-    ex, bad = S.source_exempt(p, c, hw, yh, np.zeros(len(c)))
-    assert not bad.any() and ex.sum() > 100
+    ex, audit = S.source_exempt(p, c, hw)
+    assert not audit.miss.any() and ex.sum() > 100
     pts, _ = _sample(c[ex], hw[ex], rng, 200)
     for pt in pts:
         succ = s.step(pt[:, n : n + nh], pt[:, n + nh :], np)
@@ -347,11 +343,8 @@ def test_closed_loop_margins_hold_at_every_sampled_successor():
     x = xh + rng.uniform(-1, 1, size=(N, 2)) * [0.03, 0.2]
     c = np.concatenate([x, xh, rng.uniform(-1, 1, size=(N, 1))], axis=1)
     hw = rng.uniform(0.0005, 0.01, size=c.shape)
-    k = p.k.forward(c)
-    y, yh = t.step(x, k, np), s.step(xh, c[:, 4:], np)
-    zero = np.zeros(N)
-    mb, mc, md, bad = S.margins(p, c, hw, y, yh, zero + 1e-15, zero + 1e-15)
-    assert not bad.any() and (mb >= 0).sum() > 100 and (mc >= 0).sum() > 100 and (md > 0).sum() > 100
+    mb, mc, md, audit = S.margins(p, c, hw)
+    assert not audit.miss.any() and (mb >= 0).sum() > 100 and (mc >= 0).sum() > 100 and (md > 0).sum() > 100
     pts, _ = _sample(c, hw, rng, 100)
     for pt in pts:
         kk = np.clip(p.k.forward(pt) + p.k_error * rng.uniform(-1, 1, size=(N, 1)), -3, 3)
