@@ -1,20 +1,26 @@
 """Finding pairs by name: built-in cases, ``package.module:attr`` or ``path/file.py:attr``.
 
 A certificate binds the sha256 of the file that defines its pair. ``case_file`` finds that file without
-running it, so the certifier compares the hash *before* executing anything (a file that does not match
-is never run). Running a case is guarded: whatever its code raises, ``SystemExit`` and
-``KeyboardInterrupt`` included, becomes a :class:`CaseError`, never an exit without a verdict. The
-reference must name a :class:`Pair`, or a function defined in that module that returns one.
+running anything (no parent package's ``__init__``, no import), so the certifier compares the hash
+*before* executing anything (a file that does not match is never run). The case is then run from exactly
+the bytes that were hashed, compiled fresh as a module of its own: never through the import system, so
+never from a cached ``.pyc`` and never as part of its package. While case code runs (at import and in
+every later call into it), importing a module whose file lies outside nsr's own packages, the standard
+library and the installed packages is refused (:class:`UnhashedImport`): that code is not hashed.
+Running a case is guarded: whatever its code raises, ``SystemExit`` and ``KeyboardInterrupt`` included,
+becomes a :class:`CaseError`, never an exit without a verdict. The reference must name a :class:`Pair`,
+or a function defined in that module that returns one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
-import importlib.util
 import inspect
+import os
+import site
 import sys
+import sysconfig
 import types
 from pathlib import Path
 
@@ -27,6 +33,7 @@ BUILTIN = {
     "double-pendulum": "cases.double_pendulum",
     "pendulum": "cases.pendulum",
 }
+NSR_PACKAGES = ("formats", "cases", "certifier", "trainer", "simulate")  # pyproject's [tool.setuptools] packages
 
 
 class CaseError(ValueError):
@@ -41,12 +48,109 @@ class CaseHashMismatch(CaseError):
         super().__init__(f"case '{ref}': {path} has sha256 {actual}, the manifest pins {expected}")
 
 
+class UnhashedImport(ImportError):
+    """Case code imported a module whose file is outside nsr, the standard library and the installed
+    packages: code the certificate's hash does not cover (refused before that file is read)."""
+
+
+def trusted_roots() -> tuple[str, ...]:
+    """Where importable code counts as the environment rather than the case: nsr's own packages, the
+    standard library and the installed packages (site-packages, the user's too)."""
+    here = Path(__file__).resolve().parent.parent
+    roots = [here / name for name in NSR_PACKAGES]
+    paths = sysconfig.get_paths()
+    roots += [Path(paths[k]) for k in ("stdlib", "platstdlib", "purelib", "platlib") if paths.get(k)]
+    roots += [Path(p) for p in site.getsitepackages()] if hasattr(site, "getsitepackages") else []
+    roots.append(Path(site.getusersitepackages()))
+    return tuple(sorted({os.path.realpath(r) for r in roots}))
+
+
+def _inside(path: str, roots: tuple[str, ...]) -> bool:
+    real = os.path.realpath(path)
+    return any(real == r or real.startswith(r + os.sep) for r in roots)
+
+
+_CASE_FILES: set[str] = set()  # the co_filename of every case executed in this process
+
+
+def _case_code_running() -> bool:
+    """Is case code on this thread's stack (at import, or called from the certifier)?"""
+    frame = sys._getframe(2)
+    while frame is not None:
+        if frame.f_code.co_filename in _CASE_FILES:
+            return True
+        frame = frame.f_back
+    return False
+
+
+class _ImportWatch:
+    """A meta-path finder in front of the others: while case code runs, a module that would be loaded
+    from a file outside :func:`trusted_roots` is refused (its file is located, never executed)."""
+
+    def __init__(self) -> None:
+        self.roots = trusted_roots()
+        self.busy = False
+
+    def find_spec(self, fullname, path=None, target=None):
+        if self.busy or not _case_code_running():
+            return None
+        self.busy = True  # the other finders may import (rarely): no recursion into this check
+        try:
+            spec = _spec_of(fullname, path, skip=self)
+        finally:
+            self.busy = False
+        if spec is not None and spec.has_location and spec.origin and not _inside(spec.origin, self.roots):
+            raise UnhashedImport(
+                f"case code imports '{fullname}' from {spec.origin}, outside nsr, the standard library and the "
+                "installed packages: that code is not covered by the certificate's hash (put it in the case file, "
+                "or install it as a package)",
+                name=fullname,
+                path=spec.origin,
+            )
+        return None  # the ordinary finders load it
+
+
+_WATCH: list[_ImportWatch] = []
+
+
+def _watch_imports() -> None:
+    """Install the import watch once per process (before any case code runs here)."""
+    if not _WATCH:
+        _WATCH.append(_ImportWatch())
+    if _WATCH[0] not in sys.meta_path:
+        sys.meta_path.insert(0, _WATCH[0])
+
+
+def _spec_of(fullname: str, path, skip=None):
+    """The spec the import system would find for ``fullname`` in ``path``, asking the meta-path finders
+    in order without loading anything (what ``importlib._bootstrap._find_spec`` does)."""
+    for finder in list(sys.meta_path):
+        if finder is skip:
+            continue
+        find = getattr(finder, "find_spec", None)
+        if find is None:
+            continue
+        spec = find(fullname, path, None)
+        if spec is not None:
+            return spec
+    return None
+
+
 def _guarded(ref: str, what: str, fn):
     """Run case code; anything it raises (SystemExit and KeyboardInterrupt too) is a CaseError."""
     try:
         return fn()
     except CaseError:
         raise
+    except UnhashedImport as exc:
+        raise CaseError(f"case '{ref}': {what}: {exc}") from None
+    except ImportError as exc:
+        if exc.name is None and "relative import" in str(exc):
+            raise CaseError(
+                f"case '{ref}': {what}: a case cannot use relative imports (it is run on its own from the hashed "
+                "file, never as part of a package): import installed modules by absolute name"
+            ) from None
+        raise CaseError(f"case '{ref}': {what} raised ImportError {exc}") from None
     except BaseException as exc:  # noqa: BLE001 - a case must never end the process without a verdict
         kind = type(exc).__name__
         detail = f" {exc}" if str(exc) else ""
@@ -83,11 +187,28 @@ def case_file(ref: str, base: Path | None = None) -> Path:
             )
             raise CaseError(f"case '{ref}': no file {path}{where}")
         return path.resolve()
-    spec = _guarded(ref, f"finding module '{target}'", lambda: importlib.util.find_spec(target))
-    if spec is None:
-        raise CaseError(f"case '{ref}': no module '{target}'")
+    if ref in BUILTIN:  # nsr's own file, whatever the search path holds
+        return (Path(__file__).resolve().parent / (target.rpartition(".")[2] + ".py")).resolve()
+    return _module_file(ref, target)
+
+
+def _module_file(ref: str, target: str) -> Path:
+    """The source file of module ``target``, located level by level (directories are read, nothing runs:
+    no parent package's ``__init__``, no module already imported under that name)."""
+    if not all(part.isidentifier() for part in target.split(".")):
+        raise CaseError(f"case '{ref}': '{target}' is not a module name")
+    path, spec, name = None, None, ""
+    for part in target.split("."):
+        name = f"{name}.{part}" if name else part
+        spec = _guarded(ref, f"finding module '{name}'", lambda n=name, p=path: _spec_of(n, p))
+        if spec is None:
+            raise CaseError(f"case '{ref}': no module '{name}'")
+        if name != target:
+            path = spec.submodule_search_locations
+            if path is None:
+                raise CaseError(f"case '{ref}': '{name}' is not a package")
     origin = spec.origin or ""
-    if not origin.endswith(".py") or not Path(origin).is_file():
+    if not (spec.has_location and origin.endswith(".py") and Path(origin).is_file()):
         raise CaseError(f"case '{ref}': module '{target}' has no Python source file to bind a certificate to")
     return Path(origin).resolve()
 
@@ -124,12 +245,16 @@ def _from_module(module, attr: str, ref: str, constants: str | None) -> Pair:
 
 
 def _exec_file(ref: str, path: Path, data: bytes) -> types.ModuleType:
-    """Execute exactly the bytes that were hashed, as a fresh module."""
+    """Execute exactly the bytes that were hashed, as a fresh module of no package (relative imports are
+    refused), with the import watch on."""
     name = "nsr_user_case_" + hashlib.sha256(str(path).encode()).hexdigest()[:12]
     module = types.ModuleType(name)
     module.__file__ = str(path)
+    module.__package__ = ""  # no parent package: its __init__ is not hashed and never runs
     sys.modules[name] = module
-    code = _guarded(ref, f"compiling {path}", lambda: compile(data, str(path), "exec"))
+    code = _guarded(ref, f"compiling {path}", lambda: compile(data, str(path), "exec", dont_inherit=True))
+    _CASE_FILES.add(code.co_filename)
+    _watch_imports()
     _guarded(ref, f"importing {path}", lambda: exec(code, module.__dict__))  # noqa: S102 - the user's case
     return module
 
@@ -148,11 +273,8 @@ def load(ref: str, constants: str | None = None, *, expect_sha256: str | None = 
     digest = hashlib.sha256(data).hexdigest()
     if expect_sha256 is not None and digest != expect_sha256:
         raise CaseHashMismatch(ref, path, digest, expect_sha256)
-    target, attr = _split(ref)
-    if target.endswith(".py"):
-        module = _exec_file(ref, path, data)
-    else:
-        module = _guarded(ref, f"importing module '{target}'", lambda: importlib.import_module(target))
+    _target, attr = _split(ref)
+    module = _exec_file(ref, path, data)  # the hashed bytes, never the import system (no .pyc, no __init__)
     pair = _from_module(module, attr, ref, constants)
     return dataclasses.replace(pair, source_file=str(path), reference=ref)
 

@@ -89,7 +89,12 @@ def test_a_case_reference_to_exit_is_bad_input_not_exit_0(linear_cert, tmp_path,
 
 @pytest.mark.parametrize(
     "ref, words",
-    [("os:system", "no Python source file"), ("json:dumps", "needs arguments"), ("json:JSONDecoder", "neither a Pair")],
+    [
+        ("os:system", "no Python source file"),
+        ("json.decoder:py_scanstring", "needs arguments"),
+        ("json.decoder:JSONDecoder", "neither a Pair"),
+        ("json:dumps", "relative imports"),  # a package's __init__ run on its own: its relative imports are refused
+    ],
 )
 def test_other_callables_are_never_called(tmp_path, ref, words):
     """Only a Pair, or a function defined in the module it names, is accepted (and called in a guard)."""
