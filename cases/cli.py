@@ -2,11 +2,13 @@
 
 Prints, per constant, the declared value, the largest ratio observed and where. An observed ratio above
 a declared constant proves the constant wrong: exit 1, naming it and the two points. Exit 0 when no
-constant is refuted (sampling cannot prove a constant right), 2 usage, 3 bad case reference.
+constant is refuted (sampling cannot prove a constant right), 2 usage, 3 bad case reference, 4 internal
+error (the case's code ended the audit's child process without a result among them: ``formats.supervisor``).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 
@@ -26,15 +28,29 @@ from rich.table import Table
 @click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
 def main(case, constants, samples, rounds, seed, as_json, debug):
     """Audit the declared Lipschitz constants of CASE (a built-in name, module:attr or file.py:attr)."""
+    from formats.errors import make_console
+    from formats.supervisor import supervise
+
+    work = functools.partial(_work, case, constants, samples, rounds, seed, as_json, debug)
+    sys.exit(supervise("nsr-audit", work, complete_audit, functools.partial(make_console().print, markup=False)))
+
+
+def complete_audit(code: int, record: dict) -> bool:
+    """Exit 0 only with every constant tested and none refuted; exit 1 only with a refutation."""
+    return record.get("refuted") is not None and (record["refuted"] == 0) == (code == 0)
+
+
+def _work(case, constants, samples, rounds, seed, as_json, debug, record: dict) -> int:
+    """Everything nsr-audit does, in the supervised child (case code runs only here)."""
     from formats.errors import guarded, make_console
 
     console = make_console()
-    sys.exit(
-        guarded("nsr-audit", console, debug, lambda: _run(console, case, constants, samples, rounds, seed, as_json))
+    return guarded(
+        "nsr-audit", console, debug, lambda: _run(console, case, constants, samples, rounds, seed, as_json, record)
     )
 
 
-def _run(console, case, constants, samples, rounds, seed, as_json) -> int:
+def _run(console, case, constants, samples, rounds, seed, as_json, record: dict) -> int:
     import cases
     from cases.audit import audit_pair
     from formats.errors import ExitCode, FormatError
@@ -64,6 +80,7 @@ def _run(console, case, constants, samples, rounds, seed, as_json) -> int:
     for r in refuted:
         console.print(f"{r.system}: {r.finding()}", markup=False)
     console.print(f"nsr-audit: {len(refuted)} of {len(results)} declared constants refuted", markup=False)
+    record.update(refuted=len(refuted), tested=len(results))  # for the supervisor's pipe only
     return ExitCode.NEGATIVE if refuted else ExitCode.OK
 
 

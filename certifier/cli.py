@@ -1,7 +1,9 @@
 """``nsr-certify MODEL MANIFEST``: check a certificate from its files alone and answer PASS or FAIL.
 
 Exit codes: 0 certified, 1 not certified, 2 usage (or refused as too expensive), 3 bad input,
-4 internal error. Diagnostics and progress go to stderr; the JSON report to --json (``-`` for stdout).
+4 internal error. The work (loading, case code, workers) runs in a supervised child process
+(``formats.supervisor``): exit 0 only when that child sent a complete PASS verdict and exited 0; a child
+that ended any other way (``os._exit``, a signal, the OOM killer) is exit 4 with one line. Diagnostics and progress go to stderr; the JSON report to --json (``-`` for stdout).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import functools  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -23,6 +26,7 @@ from rich.console import Console  # noqa: E402
 
 from certifier.engine import Options  # noqa: E402
 from formats.errors import ExitCode, guarded, make_console  # noqa: E402
+from formats.supervisor import supervise  # noqa: E402
 
 
 class Progress:
@@ -175,7 +179,6 @@ def main(
     debug,
 ):
     """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
-    console = make_console()
     opts = Options(
         workers=workers,
         chunk_size=chunk_size,
@@ -188,14 +191,31 @@ def main(
         refine=refine == "on",
         bounds=bounds,
     )
-    sys.exit(
-        guarded(
-            "nsr-certify", console, debug, lambda: _run(console, model, manifest, json_path, junit_path, opts, quiet)
-        )
+    console = make_console()
+    work = functools.partial(_work, model, manifest, json_path, junit_path, opts, quiet, debug)
+    say = functools.partial(console.print, markup=False)
+    sys.exit(supervise("nsr-certify", work, complete_verdict, say))
+
+
+def complete_verdict(code: int, record: dict) -> bool:
+    """Exit 0 only with a PASS and its claim; exit 1 only with a FAIL."""
+    if code == ExitCode.OK:
+        return record.get("verdict") == "PASS" and isinstance(record.get("claim"), str) and bool(record["claim"])
+    return record.get("verdict") == "FAIL"
+
+
+def _work(model, manifest, json_path, junit_path, opts: Options, quiet: bool, debug: bool, record: dict) -> int:
+    """Everything nsr-certify does, in the supervised child (case code runs only here)."""
+    console = make_console()
+    return guarded(
+        "nsr-certify",
+        console,
+        debug,
+        lambda: _run(console, model, manifest, json_path, junit_path, opts, quiet, record),
     )
 
 
-def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: bool) -> int:
+def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: bool, record: dict) -> int:
     from certifier.engine import TooExpensive, run
     from certifier.load import load
     from certifier.report import build_report, summary_lines, write_junit
@@ -247,6 +267,7 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
         write_json_atomic(json_path, report)
     if junit_path:
         write_junit(junit_path, report)
+    record.update(verdict=report["verdict"], claim=report["claim"])  # for the supervisor's pipe only
     return ExitCode.OK if outcome.passed else ExitCode.NEGATIVE
 
 

@@ -69,12 +69,23 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
     import signal
 
     def _terminate(signum, frame):
+        _stopping()
         raise Terminated()
 
+    def _interrupt(signum, frame):
+        _stopping()
+        raise KeyboardInterrupt()
+
+    def _stopping():  # the first signal stops the work; a second (Ctrl-C also forwarded by the
+        for s in (signal.SIGINT, signal.SIGTERM):  # supervisor, say) must not cut the workers' stopping short
+            signal.signal(s, signal.SIG_IGN)
+
     try:
-        previous = signal.signal(signal.SIGTERM, _terminate)
-    except ValueError:  # not the main thread (a test runner): leave SIGTERM alone
-        previous = None
+        previous = {signal.SIGTERM: signal.signal(signal.SIGTERM, _terminate)}
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, _interrupt)
+    except ValueError:  # not the main thread (a test runner): leave the signals alone
+        previous = {}
     try:
         return ExitCode(fn())
     except FormatError as exc:
@@ -98,5 +109,5 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
         console.print(f"{tool}: internal error: {type(exc).__name__}: {exc} (rerun with --debug)", markup=False)
         return ExitCode.INTERNAL
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
