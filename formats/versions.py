@@ -14,7 +14,7 @@ from formats.errors import FormatError
 MANIFEST_FORMAT = "nsr-manifest"
 MANIFEST_VERSION = "1.2"
 REPORT_FORMAT = "nsr-report"
-REPORT_VERSION = "1.3"
+REPORT_VERSION = "1.4"
 MODEL_DOMAIN = "nsr"  # ONNX metadata: nsr.format / nsr.format_version
 MODEL_FORMAT = "nsr-model"
 MODEL_VERSION = "1.0"
