@@ -21,6 +21,11 @@ from cases.system import Box, System
 REFUTE_RTOL = 1e-9
 
 
+def _refutes(observed: float, declared: float) -> bool:
+    """An observed ratio (or a non-finite value) that proves the declared constant false."""
+    return not np.isfinite(observed) or observed > declared * (1.0 + REFUTE_RTOL) + 1e-12
+
+
 @dataclass(frozen=True)
 class ConstantAudit:
     """What the audit saw for one declared constant."""
@@ -39,7 +44,7 @@ class ConstantAudit:
 
     @property
     def refuted(self) -> bool:
-        return self.nonfinite or self.observed > self.declared * (1.0 + REFUTE_RTOL) + 1e-12
+        return _refutes(self.observed, self.declared)
 
     def finding(self) -> str:
         """One line saying what refutes the constant."""
@@ -81,6 +86,13 @@ ULPS = 64
 
 def _ratios(kind: str, sys: System, a: np.ndarray, b: np.ndarray, u: np.ndarray, ub: np.ndarray):
     """Lower bounds on the difference quotients for a batch of pairs (a, u) vs (b, ub)."""
+    return _ratios_and_allowance(kind, sys, a, b, u, ub)[0]
+
+
+def _ratios_and_allowance(kind: str, sys: System, a: np.ndarray, b: np.ndarray, u: np.ndarray, ub: np.ndarray):
+    """The lower bounds ``r`` of ``_ratios`` and, per pair, the rounding allowance ``s`` subtracted from
+    each (as a ratio): the true quotient lies in [r, r + 2 s]. Two CPUs (numpy's SIMD kernels for sin,
+    exp, ... differ by a few ulps, far less than ULPS) compute quotients well inside these intervals."""
     if kind == "L_x":
         fa, fb = sys.step(a, u, np), sys.step(b, u, np)
         den = _norm(a - b)
@@ -92,12 +104,14 @@ def _ratios(kind: str, sys: System, a: np.ndarray, b: np.ndarray, u: np.ndarray,
         den = _norm(a - b)
     eps = np.finfo(np.float64).eps
     with np.errstate(all="ignore"):
-        num = _norm(fa - fb) - 2 * ULPS * eps * np.maximum(_norm(fa), _norm(fb))
+        allowance = 2 * ULPS * eps * np.maximum(_norm(fa), _norm(fb))
+        num = _norm(fa - fb) - allowance
         den = den * (1 + 4 * eps)
         r = np.where(den > 0, np.maximum(num, 0.0) / den, 0.0)
+        slack = np.where(den > 0, allowance / den, 0.0)
     # A non-finite value of f or h is a finding (no finite constant holds there), never a ratio of 0.
     finite = np.all(np.isfinite(fa), axis=-1) & np.all(np.isfinite(fb), axis=-1)
-    return np.where(finite, r, np.inf)
+    return np.where(finite, r, np.inf), np.where(finite & np.isfinite(slack), slack, 0.0)
 
 
 def _corner_biased(box: Box, rng, count: int) -> np.ndarray:
@@ -117,48 +131,97 @@ def _pairs(box: Box, rng, count: int, step: np.ndarray):
     return a, b
 
 
+def audit_boxes(sys: System, kind: str) -> tuple[Box, Box]:
+    """The boxes the audit of ``kind`` samples states and inputs from. Output constants are relied on
+    slightly outside the box (successor points): their states are sampled from a wider box."""
+    xbox = sys.states.enlarged(0.25 * float(np.max(sys.states.width))) if kind == "L_h" else sys.states
+    return xbox, sys.inputs
+
+
+def witness_ratio(sys: System, kind: str, point_a: dict, point_b: dict) -> float:
+    """The audit's ratio (its rounding-aware lower bound) at one reported pair of points, recomputed."""
+    a, b = np.array([point_a["x"]], dtype=np.float64), np.array([point_b["x"]], dtype=np.float64)
+    u, ub = np.array([point_a["u"]], dtype=np.float64), np.array([point_b["u"]], dtype=np.float64)
+    return float(_ratios(kind, sys, a, b, u, ub)[0])
+
+
+def _log_uniform_steps(rng, count: int) -> np.ndarray:
+    """Relative step sizes spread over [2**-14, 1) about evenly per octave: a uniform mantissa in [1, 2)
+    times 2**-k. Only exact operations (no ``10.0 ** x``, whose last bits differ between numpy's SIMD
+    kernels), so the audit samples the same pairs on every CPU."""
+    return np.ldexp(rng.uniform(1.0, 2.0, count), -rng.integers(1, 15, count))
+
+
+def _ranked(r: np.ndarray, slack: np.ndarray) -> np.ndarray:
+    """Indices by decreasing computed quotient r + s rounded to float32, then increasing allowance s
+    rounded to float32, then position: orders that last-bit differences between CPUs do not change
+    (float32 keeps 24 of 53 bits)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        quotient, allowance = (r + slack).astype(np.float32), slack.astype(np.float32)
+    return np.lexsort((np.arange(len(r)), allowance, -quotient))
+
+
 def audit_constant(sys: System, kind: str, *, samples: int = 4000, rounds: int = 60, seed: int = 0) -> ConstantAudit:
-    """Largest observed ratio for one constant of one system (``kind`` in L_x, L_u, L_h)."""
+    """Largest observed ratio for one constant of one system (``kind`` in L_x, L_u, L_h).
+
+    Every point the audit tries is made by exact operations from its seed; only the ratios depend on
+    the CPU (the case's sin, exp, ... come from numpy's SIMD kernels). Each ratio is known to within its
+    rounding allowance, and the search decides by those intervals, never by last bits: the hill climb
+    keeps a move only when the move's interval lies wholly above the current one, ranking and the final
+    choice treat quotients equal up to rounding as ties broken by position. Moves that gain no more than
+    rounding could fake are not followed; the largest ratio found is what refutes a constant."""
     rng = np.random.default_rng(seed)
     declared = {"L_x": sys.lipschitz.x, "L_u": sys.lipschitz.u, "L_h": sys.lipschitz.h}[kind]
-    # Output constants are relied on slightly outside the box (successor points): sample wider.
-    xbox = sys.states.enlarged(0.25 * float(np.max(sys.states.width))) if kind == "L_h" else sys.states
-    vary = sys.inputs if kind == "L_u" else xbox
-    rel = np.concatenate([np.full(samples // 2, 1e-5), 10.0 ** rng.uniform(-4, 0, samples - samples // 2)])
+    xbox, ubox = audit_boxes(sys, kind)
+    vary = ubox if kind == "L_u" else xbox
+    rel = np.concatenate([np.full(samples // 2, 1e-5), _log_uniform_steps(rng, samples - samples // 2)])
     x = _corner_biased(xbox, rng, samples)
-    u = _corner_biased(sys.inputs, rng, samples)
+    u = _corner_biased(ubox, rng, samples)
     if kind == "L_u":
         a, b = x, x
         u, ub = _pairs(vary, rng, samples, rel)
     else:
         a, b = _pairs(vary, rng, samples, rel)
         ub = u
-    r = _ratios(kind, sys, a, b, u, ub)
-    # Hill climbing from the best pairs: move both points together, keep what raises the ratio.
-    top = np.argsort(-r, kind="stable")[: min(32, samples)]
-    a, b, u, ub, r = a[top], b[top], u[top], ub[top], r[top]
-    for k in range(rounds):
-        scale = 0.1 * (0.85**k)
+    r, slack = _ratios_and_allowance(kind, sys, a, b, u, ub)
+    # Hill climbing from the best pairs: move both points together, keep what surely raises the ratio.
+    # Ranked by the computed quotient (r + s) rounded to float32, then by the smaller allowance, then by
+    # sample index: pairs whose quotients agree up to rounding (a linear f, a projection h: thousands of
+    # them) are taken tightest first, not in the order last-bit noise would give them.
+    top = _ranked(r, slack)[: min(32, samples)]
+    a, b, u, ub, r, slack = a[top], b[top], u[top], ub[top], r[top], slack[top]
+    scale = 0.1
+    for _ in range(rounds):
         da = rng.normal(size=a.shape) * scale * xbox.width
-        du = rng.normal(size=u.shape) * scale * sys.inputs.width
+        du = rng.normal(size=u.shape) * scale * ubox.width
+        scale *= 0.85  # a product, not 0.85**k: the same numbers whatever the platform's pow
         na = np.clip(a + da, xbox.low, xbox.high)
-        nu = np.clip(u + du, sys.inputs.low, sys.inputs.high)
+        nu = np.clip(u + du, ubox.low, ubox.high)
         if kind == "L_u":
             nb = na
-            nub = np.clip(ub + du, sys.inputs.low, sys.inputs.high)
+            nub = np.clip(ub + du, ubox.low, ubox.high)
         else:
             nb = np.clip(b + da, xbox.low, xbox.high)
             nub = nu
-        nr = _ratios(kind, sys, na, nb, nu, nub)
-        better = nr > r
-        a[better], b[better], u[better], ub[better], r[better] = (
+        nr, ns = _ratios_and_allowance(kind, sys, na, nb, nu, nub)
+        with np.errstate(invalid="ignore"):
+            better = nr > r + 2 * slack  # the move's interval lies above the current one
+        a[better], b[better], u[better], ub[better], r[better], slack[better] = (
             na[better],
             nb[better],
             nu[better],
             nub[better],
             nr[better],
+            ns[better],
         )
-    i = int(np.argmax(r))
+    # Of the pairs whose intervals overlap the best one's (rounding cannot tell them apart), the first is
+    # reported (the same pair on every CPU), unless only the best one refutes the constant.
+    best = int(np.argmax(r))
+    with np.errstate(invalid="ignore"):
+        tied = np.flatnonzero(r + 2 * slack >= r[best])
+    i = int(tied[_ranked(np.zeros(len(tied)), slack[tied])[0]])
+    if _refutes(float(r[best]), declared) and not _refutes(float(r[i]), declared):
+        i = best
     return ConstantAudit(
         system=sys.name,
         name=kind,
