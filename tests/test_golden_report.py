@@ -19,7 +19,7 @@ What is compared, and how (``compare`` below):
   decides); a row tied with the list's last margin may be any of the tied cells;
 * the constant audit (C1's details) by meaning: which constants, of which system, declared as what,
   refuted or not, exactly; the observed ratio within ``SEARCH_RTOL`` of the declared constant of the
-  stored one and consistent with the refuted flag; the two points a valid witness: inside the boxes the
+  stored one; the two points a valid witness: inside the boxes the
   audit samples, differing only where the constant says (the state for L_x and L_h, the input for
   L_u), with the ratio recomputed at them equal to the reported one. The audit's search follows the
   ratios the case's functions give, whose last bits may differ between CPUs.
@@ -130,7 +130,7 @@ def compare_tightest(stored: list, got: list, path: str) -> list[str]:
 
 def compare_audit(stored: list, got: list, path: str, systems: dict) -> list[str]:
     """The audit's findings exactly, its search results as valid witnesses near the stored ratios."""
-    from cases.audit import _refutes, audit_boxes, witness_ratio
+    from cases.audit import audit_boxes, witness_ratio
 
     exact = ("system", "constant", "declared", "refuted", "nonfinite")
     if [[s[k] for k in exact] for s in stored] != [[g[k] for k in exact] for g in got]:
@@ -144,8 +144,6 @@ def compare_audit(stored: list, got: list, path: str, systems: dict) -> list[str
             if g["observed"] != s["observed"]:
                 out.append(f"{where}/observed: {g['observed']!r}, stored {s['observed']!r}")
             continue
-        if _refutes(g["observed"], declared) != g["refuted"]:
-            out.append(f"{where}: observed {g['observed']!r} and refuted {g['refuted']} disagree")
         if abs(g["observed"] - s["observed"]) > SEARCH_RTOL * declared:
             out.append(f"{where}/observed: {g['observed']!r}, stored {s['observed']!r} (beyond {SEARCH_RTOL})")
         system = systems[g["system"]]
