@@ -4,8 +4,9 @@ Sampling can never prove a constant right, only wrong: an observed ratio
 ``||f(x,u) - f(x',u')|| / ||x - x'||`` above the declared constant is a proof that the constant is
 false, and the two points are the witness. The audit looks where such ratios are largest: local pairs
 along sign-vector directions (where the infinity-norm Jacobian norm is attained), random far pairs,
-then a hill-climbing search from the worst pairs found. Everything is seeded, so the audit of the same
-system gives the same numbers every time.
+then a hill-climbing search from the worst pairs found. Everything is seeded and the search decides by
+rounding intervals, not last bits, so the audit of the same system gives the same pairs every time and,
+up to rounding of the ratios, on every CPU (numpy's SIMD kernels for sin, exp, ... differ between CPUs).
 """
 
 from __future__ import annotations
@@ -214,8 +215,9 @@ def audit_constant(sys: System, kind: str, *, samples: int = 4000, rounds: int =
             nr[better],
             ns[better],
         )
-    # Of the pairs whose intervals overlap the best one's (rounding cannot tell them apart), the first is
-    # reported (the same pair on every CPU), unless only the best one refutes the constant.
+    # Of the pairs whose intervals overlap the best one's (rounding cannot tell them apart), the one with
+    # the smallest allowance, then the first, is reported (the same pair on every CPU), unless only the
+    # best one refutes the constant.
     best = int(np.argmax(r))
     with np.errstate(invalid="ignore"):
         tied = np.flatnonzero(r + 2 * slack >= r[best])
