@@ -15,19 +15,32 @@ import sys
 import click
 from rich.table import Table
 
+from cases.system import CONSTANT_SETS
+from formats.errors import exit_codes_help
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(
+    context_settings={"help_option_names": ["-h", "--help"]},
+    epilog=exit_codes_help("no declared constant refuted (sampling cannot prove one right)", "a constant refuted"),
+)
 @click.argument("case")
-@click.option("--constants", default=None, help="Constant set: sound (default) or paper.")
+@click.option(
+    "--constants",
+    default=None,
+    metavar="SET",
+    help=f"The case's constant set: {CONSTANT_SETS}.",
+)
 @click.option(
     "--samples", type=click.IntRange(min=10), default=20000, show_default=True, help="Random pairs per constant."
 )
 @click.option("--rounds", type=click.IntRange(min=0), default=120, show_default=True, help="Local-search rounds.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout.")
-@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the random samples.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON on stdout (default: a table only).")
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors (default: one line).")
+@click.version_option(package_name="nsr")
 def main(case, constants, samples, rounds, seed, as_json, debug):
-    """Audit the declared Lipschitz constants of CASE (a built-in name, module:attr or file.py:attr)."""
+    """Audit the declared Lipschitz constants of CASE (a built-in name, package.module:attr, or
+    path/file.py[:attr], attr make by default)."""
     from formats.errors import make_console
     from formats.supervisor import supervise
 

@@ -160,9 +160,12 @@ def _guarded(ref: str, what: str, fn):
 def _split(ref: str) -> tuple[str, str]:
     if ref in BUILTIN:
         return BUILTIN[ref], "make"
+    if ref.endswith(".py"):  # path/file.py means path/file.py:make
+        return ref, "make"
     if ":" not in ref:
         raise CaseError(
-            f"unknown case '{ref}' (built-in: {', '.join(BUILTIN)}; or 'package.module:attr', 'path/file.py:attr')"
+            f"unknown case '{ref}' (built-in: {', '.join(BUILTIN)}; or 'package.module:attr', "
+            "'path/file.py[:attr]' with attr make by default)"
         )
     target, attr = ref.rsplit(":", 1)
     if not attr.isidentifier():

@@ -72,6 +72,9 @@ class Box:
         return f"Box(low={self.low.tolist()}, high={self.high.tolist()})"
 
 
+CONSTANT_SETS = "sound (audited, the default) or paper (the paper's declared values, where a case has them)"
+
+
 @dataclass(frozen=True)
 class Lipschitz:
     """Declared infinity-norm Lipschitz constants.

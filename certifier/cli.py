@@ -25,8 +25,9 @@ import click  # noqa: E402
 from rich.console import Console  # noqa: E402
 
 from certifier.engine import Options  # noqa: E402
-from formats.errors import ExitCode, guarded, make_console  # noqa: E402
+from formats.errors import ExitCode, exit_codes_help, guarded, make_console  # noqa: E402
 from formats.supervisor import supervise  # noqa: E402
+from formats.versions import SPEC_VERSION  # noqa: E402
 
 
 class Progress:
@@ -85,20 +86,41 @@ def unwritable(path: str) -> str:
     return ""
 
 
+def _starts_like_json(path: str) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return f.read(64).lstrip()[:1] == b"{"
+    except OSError:
+        return False
+
+
+def swapped(model: str, manifest: str) -> bool:
+    """MODEL is a JSON file and MANIFEST is not (an ONNX file never starts with '{'): the user swapped them."""
+    return _starts_like_json(model) and not _starts_like_json(manifest)
+
+
 DEFAULTS = Options()  # the CLI's defaults are the engine's
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(
+    context_settings={"help_option_names": ["-h", "--help"]},
+    help=f"Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v{SPEC_VERSION} "
+    "(docs/certificate-spec.md).",
+    epilog=exit_codes_help("certified (PASS)", "not certified (FAIL)"),
+)
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.argument("manifest", type=click.Path(dir_okay=False))
 @click.option(
     "--json",
     "json_path",
     type=click.Path(dir_okay=False, allow_dash=True),
-    help="Write the full JSON report here ('-' for stdout).",
+    help="Write the full JSON report here ('-' for stdout). Default: none.",
 )
 @click.option(
-    "--junit", "junit_path", type=click.Path(dir_okay=False), help="Write a JUnit XML file (one test case per check)."
+    "--junit",
+    "junit_path",
+    type=click.Path(dir_okay=False),
+    help="Write a JUnit XML file (one test case per check). Default: none.",
 )
 @click.option(
     "--workers",
@@ -121,19 +143,24 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
     show_default=True,
     help="Refuse grids with more (cell, input) pairs.",
 )
-@click.option("--force", is_flag=True, help="Run even above --max-pairs.")
-@click.option("--all-checks", is_flag=True, help="Run C2 and C3 even when an earlier grid check fails.")
+@click.option("--force", is_flag=True, help="Run even above --max-pairs (default: refuse, exit 2).")
+@click.option(
+    "--all-checks",
+    is_flag=True,
+    help="Run C2 and C3 even when an earlier grid check fails (default: stop at the first).",
+)
 @click.option(
     "--checkpoint",
     type=click.Path(dir_okay=False),
     default=None,
-    help="Record finished C3 blocks in this file; rerunning the same command resumes from it.",
+    help="Record finished C3 blocks in this file; rerunning the same command resumes from it. Default: none.",
 )
 @click.option(
     "--cluster",
     default=None,
     metavar="ADDRESS",
-    help="Run C3 on a Dask cluster: tcp://HOST:8786, tls://..., or a scheduler file (docs/cluster.md).",
+    help="Run C3 on a Dask cluster: tcp://HOST:8786, tls://..., or a scheduler file (docs/cluster.md). "
+    "Default: this machine's cores.",
 )
 @click.option(
     "--cluster-timeout",
@@ -157,8 +184,10 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
     help="With --refine on: interval bounds of the networks; linear: then a linear relaxation where they fail; "
     "closed-loop: then the successors bounded through the closed loop (affine arithmetic) where those fail.",
 )
-@click.option("--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr.")
-@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+@click.option(
+    "--quiet", "-q", is_flag=True, help="Only the verdict line (and any warning) on stderr (default: progress too)."
+)
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors (default: one line).")
 @click.version_option(package_name="nsr")
 def main(
     model,
@@ -178,7 +207,7 @@ def main(
     quiet,
     debug,
 ):
-    """Certify MODEL (model.onnx) against MANIFEST (manifest.json), following the nsr spec v1.1."""
+    """nsr-certify (the help text is the decorator's: it names the current spec version)."""
     opts = Options(
         workers=workers,
         chunk_size=chunk_size,
@@ -231,6 +260,13 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
             )
             return ExitCode.USAGE
 
+    if swapped(model, manifest):
+        console.print(
+            f"nsr-certify: the arguments are MODEL MANIFEST; {model} is a JSON file and {manifest} is not: "
+            f"swap them (nsr-certify {manifest} {model})",
+            markup=False,
+        )
+        return ExitCode.USAGE
     for opt, path in (("--json", json_path), ("--junit", junit_path), ("--checkpoint", opts.checkpoint)):
         problem = unwritable(path) if path and path != "-" else ""
         if problem:

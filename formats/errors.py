@@ -55,6 +55,14 @@ class ExitCode(IntEnum):
     TERMINATED = 143  # SIGTERM
 
 
+def exit_codes_help(ok: str, negative: str) -> str:
+    """The epilog every command's --help ends with: its exit codes (0 and 1 in the command's words)."""
+    return (
+        f"Exit codes: 0 {ok}; 1 {negative}; 2 usage; 3 bad input (a file, case or setting nsr cannot read); "
+        "4 internal error; 130 interrupted (SIGINT); 143 terminated (SIGTERM)."
+    )
+
+
 class Terminated(BaseException):
     """Raised in the main process on SIGTERM, so that workers are stopped and the exit code is 143."""
 

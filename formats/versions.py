@@ -11,6 +11,7 @@ import warnings
 
 from formats.errors import FormatError
 
+SPEC_VERSION = "1.4"  # docs/certificate-spec.md: the certificate nsr-certify checks
 MANIFEST_FORMAT = "nsr-manifest"
 MANIFEST_VERSION = "1.2"
 REPORT_FORMAT = "nsr-report"

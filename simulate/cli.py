@@ -15,8 +15,13 @@ from pathlib import Path
 import click
 import numpy as np
 
+from formats.errors import exit_codes_help
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+@click.command(
+    context_settings={"help_option_names": ["-h", "--help"]},
+    epilog=exit_codes_help("no violation found", "a violation found (for a certified model: a soundness bug)"),
+)
 @click.argument("model", type=click.Path(dir_okay=False))
 @click.argument("manifest", type=click.Path(dir_okay=False))
 @click.option(
@@ -36,8 +41,9 @@ import numpy as np
 @click.option(
     "--keep", type=click.IntRange(min=1), default=20, show_default=True, help="Runs whose traces are saved and plotted."
 )
-@click.option("--no-plot", is_flag=True, help="Skip the figures (they need the plot extra).")
-@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+@click.option("--no-plot", is_flag=True, help="Skip the figures (they need the plot extra; default: draw them).")
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors (default: one line).")
+@click.version_option(package_name="nsr")
 def main(model, manifest, out_dir, runs, steps, mode, seed, keep, no_plot, debug):
     """Simulate the closed loop of a certificate's interface and look for violations."""
     from formats.errors import guarded, make_console

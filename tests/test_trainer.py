@@ -158,7 +158,7 @@ def test_bad_case_and_bad_config(tmp_path):
     from trainer.cli import main as train_cli
 
     res = CliRunner().invoke(train_cli, ["nope", "--out", str(tmp_path)])
-    assert res.exit_code == 2 and "unknown case 'nope'" in res.output
+    assert res.exit_code == 3 and "unknown case 'nope'" in res.output
     cfg = tmp_path / "t.toml"
     cfg.write_text("state_step = 'fine'\n")
     res = CliRunner().invoke(train_cli, ["demo", "--out", str(tmp_path), "--config", str(cfg)])

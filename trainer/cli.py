@@ -1,7 +1,7 @@
 """``nsr-train [CASE] --out DIR``: train V and K for a pair and write a certificate for nsr-certify.
 
 Exit codes: 0 trained and exported (whatever the in-process checks said: verdicts are nsr-certify's),
-2 usage (bad case name, bad flag), 3 bad input (a config file that cannot be read), 4 internal.
+2 usage (a bad flag), 3 bad input (an unknown case, a config file that cannot be read), 4 internal.
 """
 
 from __future__ import annotations
@@ -19,13 +19,32 @@ from pathlib import Path  # noqa: E402
 import click  # noqa: E402
 from rich.console import Console  # noqa: E402
 
+from cases.system import CONSTANT_SETS  # noqa: E402
+from formats.errors import exit_codes_help  # noqa: E402
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+
+def _default(key: str, text: str) -> str:
+    """Help text with the built-in default of a setting (the case's defaults and --config come first)."""
+    from trainer.config import TrainConfig
+
+    value = getattr(TrainConfig(), key)
+    return f"{text} Default: the case's or --config's, else {value!r}."
+
+
+@click.command(
+    context_settings={"help_option_names": ["-h", "--help"]},
+    epilog=exit_codes_help("trained and exported (verdicts are nsr-certify's)", "not used"),
+)
 @click.argument("case", required=False)
 @click.option(
     "--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Folder for model.onnx and manifest.json."
 )
-@click.option("--config", "config_file", type=click.Path(dir_okay=False), help="A TOML file of training settings.")
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(dir_okay=False),
+    help="A TOML file of training settings (keys: the flags below with _ for -). Default: none.",
+)
 @click.option(
     "--preset",
     type=click.Choice(["default", "paper"]),
@@ -33,18 +52,33 @@ from rich.console import Console  # noqa: E402
     show_default=True,
     help="paper: the paper's architectures (V 5x20, K 5x200, N = 500).",
 )
-@click.option("--constants", default=None, help="The case's constant set (sound by default).")
-@click.option("--seed", type=int, default=None)
-@click.option("--epsilon", type=float, default=None)
-@click.option("--state-step", type=float, default=None)
-@click.option("--input-step", type=float, default=None)
-@click.option("--initial-step", type=float, default=None)
-@click.option("--min-state-step", type=float, default=None, help="Adaptive cells: split root cells down to this.")
-@click.option("--min-input-step", type=float, default=None, help="Adaptive cells: split input cells down to this.")
-@click.option("--max-minutes", type=float, default=None, help="Training budget (default 9).")
-@click.option("--max-rounds", type=int, default=None, help="Certification rounds at most.")
+@click.option("--constants", default=None, metavar="SET", help=f"The case's constant set: {CONSTANT_SETS}.")
+@click.option("--seed", type=int, default=None, help=_default("seed", "Seed of the initial weights and samples."))
+@click.option("--epsilon", type=float, default=None, help=_default("epsilon", "Output tolerance."))
+@click.option("--state-step", type=float, default=None, help=_default("state_step", "Root cell width in the states."))
+@click.option("--input-step", type=float, default=None, help=_default("input_step", "Cell width in the source input."))
 @click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None, help="auto (default): CUDA when present."
+    "--initial-step", type=float, default=None, help=_default("initial_step", "Cell width in the source's initial set.")
+)
+@click.option(
+    "--min-state-step",
+    type=float,
+    default=None,
+    help=_default("min_state_step", "Adaptive cells: split root cells down to this (none: no splitting)."),
+)
+@click.option(
+    "--min-input-step",
+    type=float,
+    default=None,
+    help=_default("min_input_step", "Adaptive cells: split input cells down to this (none: no splitting)."),
+)
+@click.option("--max-minutes", type=float, default=None, help=_default("max_minutes", "Training budget in minutes."))
+@click.option("--max-rounds", type=int, default=None, help=_default("max_rounds", "Certification rounds at most."))
+@click.option(
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default=None,
+    help=_default("device", "auto: CUDA when present."),
 )
 @click.option(
     "--threads",
@@ -53,9 +87,10 @@ from rich.console import Console  # noqa: E402
     show_default=True,
     help="torch threads. The trained weights depend on it: examples/demo is the default, one thread.",
 )
-@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt.")
-@click.option("--quiet", "-q", is_flag=True)
-@click.option("--debug", is_flag=True, help="Show a traceback on internal errors.")
+@click.option("--resume", is_flag=True, help="Continue from DIR/checkpoint.pt (default: start afresh).")
+@click.option("--quiet", "-q", is_flag=True, help="No progress lines (default: one per round).")
+@click.option("--debug", is_flag=True, help="Show a traceback on internal errors (default: one line).")
+@click.version_option(package_name="nsr")
 def main(
     case,
     out_dir,
@@ -77,7 +112,8 @@ def main(
     quiet,
     debug,
 ):
-    """Train a neural simulation relation for CASE (default: demo) and export it to --out."""
+    """Train a neural simulation relation for CASE (default: demo; a built-in name, package.module:attr or
+    path/file.py[:attr], attr make by default) and export it to --out."""
     from formats.errors import guarded, make_console
 
     console = make_console()
@@ -97,14 +133,14 @@ def main(
 
     def body() -> int:
         import cases
-        from formats.errors import ExitCode
-        from trainer.config import SettingError, load_config
+        from formats.errors import ExitCode, FormatError
+        from trainer.config import load_config
 
         cfg = load_config(case, config_file, preset, overrides)
         try:
             pair = cases.load(cfg.case, cfg.constants)
-        except cases.CaseError as exc:  # the CASE argument names nothing usable: a usage error
-            raise SettingError(str(exc)) from None
+        except cases.CaseError as exc:  # the CASE argument names nothing usable: bad input, as in every command
+            raise FormatError("case", None, str(exc)) from None
         try:
             import torch
         except ImportError:
