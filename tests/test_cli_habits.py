@@ -18,7 +18,12 @@ from simulate.cli import main as simulate_main
 from trainer.cli import main as train_main
 
 UNSET = getattr(click.core, "UNSET", None)  # click >= 8.3: "no default" is a sentinel, not None
-COMMANDS = {"nsr-certify": certify_main, "nsr-audit": audit_main, "nsr-train": train_main, "nsr-simulate": simulate_main}
+COMMANDS = {
+    "nsr-certify": certify_main,
+    "nsr-audit": audit_main,
+    "nsr-train": train_main,
+    "nsr-simulate": simulate_main,
+}
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -87,7 +92,9 @@ def test_an_unknown_case_is_bad_input_in_every_command(linear_cert, tmp_path):
     bad.write_text(json.dumps(data))
     (tmp_path / "model.onnx").write_bytes(Path(model).read_bytes())
     for main in (certify_main, simulate_main):
-        args = [str(tmp_path / "model.onnx"), str(bad)] + (["--out", str(tmp_path / "s")] if main is simulate_main else [])
+        args = [str(tmp_path / "model.onnx"), str(bad)] + (
+            ["--out", str(tmp_path / "s")] if main is simulate_main else []
+        )
         res = CliRunner().invoke(main, args)
         assert res.exit_code == 3 and "no-such-case" in res.output, res.output
 
