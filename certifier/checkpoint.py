@@ -9,8 +9,10 @@ round-trips floats exactly), so the report is identical to an uninterrupted run'
 (which says how many blocks were read back).
 
 A resumed PASS relies on those lines, so each carries an HMAC-SHA256 under a key that only this user
-on this machine can read (``~/.cache/nsr/checkpoint.key``, created on first use, mode 0600): a line
-written or edited by anyone else does not verify and its block is computed again.
+on this machine can read (``$XDG_CACHE_HOME/nsr/checkpoint.key``, by default ``~/.cache/nsr/``, created
+on first use, mode 0600, in a folder of mode 0700): a line written or edited by anyone else does not
+verify and its block is computed again. A key that anyone else could have read or planted is refused
+(exit 3), never used (see ``secret``).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import hmac
 import json
 import os
 import platform
+import stat
 from pathlib import Path
 
 from certifier.results import StepResult
@@ -44,22 +47,103 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
-def _secret() -> bytes:
-    """This user's checkpoint key (32 random bytes), created on first use and readable only by them."""
-    folder = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "nsr"
-    path = folder / "checkpoint.key"
-    if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / f".checkpoint.key.{os.getpid()}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(os.urandom(32))
+KEY_NAME = "checkpoint.key"
+KEY_BYTES = 32
+
+
+def key_folder() -> Path:
+    """Where this user's checkpoint key lives: ``$XDG_CACHE_HOME/nsr`` (an absolute one), else ``~/.cache/nsr``."""
+    cache = os.environ.get("XDG_CACHE_HOME", "")
+    return Path(cache if os.path.isabs(cache) else Path.home() / ".cache") / "nsr"
+
+
+def _refuse(path: Path, problem: str) -> FormatError:
+    return FormatError(
+        str(path),
+        None,
+        f"{problem}: the checkpoint key must be a regular file of {KEY_BYTES} bytes, owned by you, mode 0600 (nothing "
+        "for group or others), in a folder owned by you that no one else can write (delete it to have a new one made)",
+    )
+
+
+def _open_folder(folder: Path) -> int:
+    """The key's folder, opened (created 0700 if missing) and checked: a directory owned by this user that
+    neither group nor others can write, so no one else can put a key there or swap the one there."""
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
         try:
-            os.link(tmp, path)  # never replaces a key another process created meanwhile
+            os.mkdir(folder, 0o700)
         except FileExistsError:
             pass
-        tmp.unlink()
-    return path.read_bytes()
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as exc:
+        raise _refuse(folder, f"cannot be made or opened as a folder ({exc.strerror})") from None
+    st = os.fstat(fd)
+    problem = ""
+    if st.st_uid != os.geteuid():
+        problem = f"is owned by uid {st.st_uid}, not by you (uid {os.geteuid()})"
+    elif st.st_mode & 0o022:
+        problem = f"is writable by {'group' if st.st_mode & 0o020 else 'others'} (mode {stat.S_IMODE(st.st_mode):04o})"
+    if problem:
+        os.close(fd)
+        raise _refuse(folder, problem)
+    return fd
+
+
+def _create_key(dir_fd: int) -> None:
+    """Write a fresh key under a temporary name (O_EXCL, mode 0600) and link it into place: a reader never
+    sees half a key, and a key another process created meanwhile is never replaced."""
+    tmp = f".{KEY_NAME}.{os.getpid()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600, dir_fd=dir_fd)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(os.urandom(KEY_BYTES))
+            fh.flush()
+            os.fsync(fh.fileno())
+        try:
+            os.link(tmp, KEY_NAME, src_dir_fd=dir_fd, dst_dir_fd=dir_fd, follow_symlinks=False)
+        except FileExistsError:
+            pass
+    finally:
+        os.unlink(tmp, dir_fd=dir_fd)
+
+
+def secret() -> bytes:
+    """This user's checkpoint key (32 random bytes), created on first use and readable only by them.
+
+    A key file anyone else could have read or written is refused, never used: with a planted or
+    world-readable key, lines forged and signed with it would verify, and their blocks would count.
+    Refused: a folder not owned by this user or writable by group or others, a key that is a symlink
+    (opened with O_NOFOLLOW, and O_NONBLOCK so a planted FIFO cannot hang the run) or not a regular file, one owned by another user, one with any group or
+    other permission bit, one of another length. The checks are on the opened descriptors (fstat), so
+    nothing can be swapped between checking and reading."""
+    folder = key_folder()
+    path = folder / KEY_NAME
+    dir_fd = _open_folder(folder)
+    try:
+        try:
+            fd = os.open(KEY_NAME, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=dir_fd)
+        except FileNotFoundError:
+            _create_key(dir_fd)
+            fd = os.open(KEY_NAME, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK, dir_fd=dir_fd)
+    except OSError as exc:
+        if os.path.islink(path):
+            raise _refuse(path, "is a symlink") from None
+        raise _refuse(path, f"cannot be opened ({exc.strerror})") from None
+    finally:
+        os.close(dir_fd)
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fh.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise _refuse(path, "is not a regular file")
+        if st.st_uid != os.geteuid():
+            raise _refuse(path, f"is owned by uid {st.st_uid}, not by you (uid {os.geteuid()})")
+        if st.st_mode & 0o077:
+            raise _refuse(path, f"has mode {stat.S_IMODE(st.st_mode):04o} (others than you may read or write it)")
+        key = fh.read(KEY_BYTES + 1)
+    if len(key) != KEY_BYTES:
+        raise _refuse(path, f"holds {len(key)} bytes, not {KEY_BYTES}")
+    return key
 
 
 class Checkpoint:
@@ -69,7 +153,7 @@ class Checkpoint:
         self.done: dict[int, StepResult] = {}
         self.rejected = 0  # lines whose HMAC did not verify (computed again)
         self._fh = None
-        self._secret = _secret()
+        self._secret = secret()
 
     def _mac(self, block: int, result: dict) -> str:
         body = json.dumps({"key": self.key, "block": block, "result": result}, sort_keys=True)

@@ -216,6 +216,10 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
         if problem:
             console.print(f"nsr-certify: {opt} {path}: {problem}", markup=False)
             return ExitCode.USAGE
+    if opts.checkpoint:
+        from certifier.checkpoint import secret
+
+        secret()  # a key anyone else could have read or planted is refused before any work (exit 3)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         loaded = load(model, manifest)
