@@ -81,13 +81,24 @@ class TCover:
             mag = float(np.max(np.abs(np.r_[self.grid.low, self.grid.low + self.grid.steps * self.grid.counts])))
             slack = (2 * M.CASE_ULPS + M.ARITH_ULPS) * M.EPS * (4 * mag + self.window) * 2
             self.enum_window = self.window + slack
-            self.widths = [int(math.floor(2 * self.enum_window / self.grid.steps[d])) + 3 for d in self.out_t]
+            self.widths = [self._window_cells(d) for d in self.out_t]
         else:
             self.out_t, self.out_s, self.widths = [], [], []
             self.free = list(range(self.n + self.nh))
         self.base_counts = tuple(int(self.grid.counts[d]) for d in self.free)
         self.base_size = math.prod(self.base_counts)
         self.per_base = math.prod(self.widths)
+
+    def _window_cells(self, d: int) -> int:
+        """How many cells of target dimension ``d`` a window is enumerated over: those a window of
+        half-width ``enum_window`` can meet (plus one either side), never more than the dimension has
+        (``cells`` then starts the window inside the grid). A box of width 0 there has one cell of width
+        0: its window is that cell (nothing to divide by)."""
+        count, step = int(self.grid.counts[d]), float(self.grid.steps[d])
+        if step == 0.0:
+            return count
+        cells = 2 * self.enum_window / step
+        return count if not cells < count else min(count, int(math.floor(cells)) + 3)
 
     @property
     def candidates(self) -> int:
@@ -111,13 +122,16 @@ class TCover:
             )
             idx = np.repeat(idx, offsets.shape[0], axis=0)
             for k, (dt, ds) in enumerate(zip(self.out_t, self.out_s)):
-                src_c = self.grid.low[ds] + (idx[:, ds] + 0.5) * self.grid.steps[ds]
-                first = (
-                    np.floor((src_c - self.enum_window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5).astype(
-                        np.int64
-                    )
-                    - 1
-                )
+                count = int(self.grid.counts[dt])
+                if self.grid.steps[dt] == 0.0:  # one cell of width 0: the window is it
+                    first = np.zeros(len(idx), dtype=np.int64)
+                else:
+                    src_c = self.grid.low[ds] + (idx[:, ds] + 0.5) * self.grid.steps[ds]
+                    start = np.floor((src_c - self.enum_window - self.grid.low[dt]) / self.grid.steps[dt] - 0.5) - 1
+                    # A window starting before the grid starts at its first cell instead: it is at most
+                    # ``count`` cells wide, so it still holds every cell of the window it replaces that
+                    # exists (more candidates at most; keep() decides exactly).
+                    first = np.clip(start, 0, count).astype(np.int64)
                 idx[:, dt] = first + np.tile(offsets[:, k], m)
             ok = np.all((idx[:, self.out_t] >= 0) & (idx[:, self.out_t] < self.grid.counts[self.out_t]), axis=1)
             idx = idx[ok]

@@ -190,7 +190,7 @@ def write_junit(path: str | Path, report: dict) -> None:
         case = ET.SubElement(suite, "testcase", classname="nsr.certificate", name=f"{c['name']} {c['title']}")
         if c["status"] == "fail":
             fail = ET.SubElement(case, "failure", message=printable("; ".join(c["reasons"])[:2000]))
-            fail.text = printable("\n".join(c["reasons"]))
+            fail.text = "\n".join(printable(r) for r in c["reasons"])  # one line per reason
         elif c["status"] == "not run":
             ET.SubElement(case, "skipped", message="not run: an earlier check failed")
     if report.get("warnings"):

@@ -6,6 +6,8 @@ the columns; C3 does it a dozen times per (cell, input) pair. NaN propagates as 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -24,11 +26,12 @@ def row_min(a: np.ndarray) -> np.ndarray:
 
 
 def row_max_abs(*arrays: np.ndarray) -> np.ndarray:
-    """max over all columns of all arrays of |value|, per row (NaN if any is NaN)."""
+    """max over all columns of all arrays of |value|, per row (NaN if any is NaN). Any number of rows,
+    none included (a block of the cover may hold no cell); at least one column among the arrays."""
     out = None
     for a in arrays:
         a = np.asarray(a, dtype=np.float64)
-        cols = a.reshape(len(a), -1)
+        cols = a.reshape(a.shape[0], math.prod(a.shape[1:]))  # -1 cannot be inferred with no rows
         for j in range(cols.shape[1]):
             v = np.abs(cols[:, j])
             out = v if out is None else np.maximum(out, v, out=out)

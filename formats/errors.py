@@ -5,17 +5,27 @@ from __future__ import annotations
 import re
 from enum import IntEnum
 
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+# Every C0 and C1 control character (tab and newline included) and the Unicode line and paragraph
+# separators (str.splitlines and some log viewers break lines there).
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029]")
 
 
 def printable(text: str) -> str:
-    """Control characters (ANSI escapes among them) shown as \\xNN: a hostile manifest or case file must
-    not move the cursor or rewrite what a person reads at a terminal ("verdict: PASS")."""
-    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+    """Control characters (ANSI escapes, tabs and newlines among them) shown as \\xNN (\\uNNNN above 0xff):
+    a hostile manifest, model or case file must not move the cursor, rewrite what a person reads at a
+    terminal, or start a line of its own ("verdict: PASS") in what a CI log shows. The result is one line."""
+    return _CONTROL.sub(
+        lambda m: f"\\x{ord(m.group()):02x}" if ord(m.group()) < 256 else f"\\u{ord(m.group()):04x}", text
+    )
 
 
 def make_console():
-    """The one stderr console of a command (rich), printing untrusted text with control characters shown."""
+    """The one stderr console of a command (rich), printing untrusted text with control characters shown.
+
+    Every message a command prints is one ``print`` of one line (rich objects, a progress bar or a
+    traceback with --debug, pass through untouched), so each string is shown with ``printable``: a
+    newline inside a message is always untrusted text (a node name, a case reference, an exception's
+    message) and is shown as \\x0a, never obeyed."""
     from rich.console import Console
 
     class SafeConsole(Console):

@@ -392,6 +392,8 @@ def _chain(file: str, graph, out_name: str, inits: dict, dims: dict[str, int], p
         node = Node(file, proto, _attributes(file, proto, rule), width, consts)
         layer = rule.read(node)
         if isinstance(layer, Affine):
+            if layer.out_dim == 0:  # an empty layer: every bound over its outputs would be over nothing
+                raise node.refuse("has output width 0 (a layer needs at least one unit)")
             width = layer.out_dim
         layers.append(layer)
     if not any(isinstance(layer, Affine) for layer in layers):

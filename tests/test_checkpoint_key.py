@@ -47,7 +47,7 @@ def one_line(res) -> str:
 @pytest.fixture()
 def failing_run(tmp_path, cache):
     """A FAIL certificate (the interface gain is off) run once with a checkpoint: (args, checkpoint)."""
-    model, manifest = build_linear(tmp_path, k_gain=0.6)
+    model, manifest = build_linear(tmp_path, k_gain=0.6, grid=dict(state_step=0.04, input_step=0.04, initial_step=0.04))
     ckpt = tmp_path / "run.ckpt"
     args = [str(model), str(manifest), "--workers", "1", "--all-checks", "--checkpoint", str(ckpt)]
     res = CliRunner().invoke(main, args)
@@ -72,18 +72,14 @@ def forge(ckpt: Path, with_key: bytes) -> int:
     return changed
 
 
-def test_the_forger_signs_like_the_checkpoint(failing_run, cache):
-    """The forging below is the real thing: re-signing an honest line with the honest key reproduces it."""
-    _, ckpt = failing_run
-    lines = ckpt.read_text().splitlines()
-    header, entry = json.loads(lines[0]), json.loads(lines[1])
-    assert entry["mac"] == sign(secret(), header["key"], entry["block"], entry["result"])
-
-
 def test_a_planted_world_readable_key_cannot_turn_a_fail_into_a_pass(failing_run, cache):
     """A restored cache folder brings a key others know (mode 0644): lines forged and signed with it
     verify under it, so the key itself must be refused."""
     args, ckpt = failing_run
+    lines = ckpt.read_text().splitlines()
+    header, entry = json.loads(lines[0]), json.loads(lines[1])
+    # the forging is the real thing: re-signing an honest line with the honest key reproduces it
+    assert entry["mac"] == sign(secret(), header["key"], entry["block"], entry["result"])
     planted = b"k" * 32
     key = cache / "nsr" / KEY_NAME
     key.unlink()
@@ -162,20 +158,16 @@ def test_a_key_or_folder_owned_by_someone_else_is_refused(cache):
         secret()
 
 
-def test_the_key_is_made_private_and_a_normal_run_resumes(tmp_path, cache):
-    """First use makes the folder 0700 and the key 0600 (32 random bytes); the same command run again
+def test_the_key_is_made_private_and_a_normal_run_resumes(failing_run, cache):
+    """First use made the folder 0700 and the key 0600 (32 random bytes); the same command run again
     reads every block back and gives the same verdict."""
     assert key_folder() == cache / "nsr"
-    model, manifest = build_linear(tmp_path)
-    ckpt = tmp_path / "run.ckpt"
-    args = [str(model), str(manifest), "--workers", "1", "--chunk-size", "2000", "--checkpoint", str(ckpt)]
-    first = CliRunner().invoke(main, args)
-    assert first.exit_code == 0, first.output
+    args, ckpt = failing_run
     folder, key = cache / "nsr", cache / "nsr" / KEY_NAME
     assert stat.S_IMODE(folder.stat().st_mode) & 0o077 == 0
     assert stat.S_IMODE(key.lstat().st_mode) == 0o600 and len(key.read_bytes()) == 32
     assert not [p for p in folder.iterdir() if p.name != KEY_NAME]  # no temporary file left behind
     blocks = len(ckpt.read_text().splitlines()) - 1
     again = CliRunner().invoke(main, args)
-    assert again.exit_code == 0 and f"resuming from {ckpt}: {blocks:,} of {blocks:,}" in again.output, again.output
-    assert "did not verify" not in again.output
+    assert again.exit_code == 1 and f"resuming from {ckpt}: {blocks:,} of {blocks:,}" in again.output, again.output
+    assert "did not verify" not in again.output and "verdict: FAIL" in again.output
