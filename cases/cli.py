@@ -55,7 +55,10 @@ def complete_audit(code: int, record: dict) -> bool:
 
 def _work(case, constants, samples, rounds, seed, as_json, debug, record: dict) -> int:
     """Everything nsr-audit does, in the supervised child (case code runs only here)."""
+    from cases.registry import strict_imports
     from formats.errors import guarded, make_console
+
+    strict_imports()
 
     console = make_console()
     return guarded(

@@ -18,10 +18,12 @@ import dataclasses
 import hashlib
 import inspect
 import os
+import re
 import site
 import sys
 import sysconfig
 import types
+import unicodedata
 from pathlib import Path
 
 from cases.system import Pair
@@ -90,9 +92,10 @@ class _ImportWatch:
     def __init__(self) -> None:
         self.roots = trusted_roots()
         self.busy = False
+        self.strict = False  # a process that does nothing but check: watch every import, case frame or not
 
     def find_spec(self, fullname, path=None, target=None):
-        if self.busy or not _case_code_running():
+        if self.busy or not (self.strict or _case_code_running()):
             return None
         self.busy = True  # the other finders may import (rarely): no recursion into this check
         try:
@@ -119,6 +122,14 @@ def _watch_imports() -> None:
         _WATCH.append(_ImportWatch())
     if _WATCH[0] not in sys.meta_path:
         sys.meta_path.insert(0, _WATCH[0])
+
+
+def strict_imports() -> None:
+    """From now on refuse every import of an unhashed module in this process, whatever the stack (a thread
+    started by case code, code it compiled under another file name): for processes that only check a
+    certificate (nsr-certify's and nsr-audit's supervised child, the local pool's workers)."""
+    _watch_imports()
+    _WATCH[0].strict = True
 
 
 def _spec_of(fullname: str, path, skip=None):
@@ -247,6 +258,39 @@ def _from_module(module, attr: str, ref: str, constants: str | None) -> Pair:
     return pair
 
 
+_CODING = re.compile(rb"^[ \t\f]*#.*?coding[:=][ \t]*([-\w.]+)")
+_VISIBLE_WHITESPACE = "\t\n\r\f"
+
+
+def readable_source(ref: str, path: Path, data: bytes) -> str:
+    """The case file's text, only if it runs as a reviewer reads it: UTF-8 (no other coding declaration:
+    UTF-7 turns '+AAo-' in a comment into a line of code), and no control or format character (bidi
+    overrides, zero-width characters) but tab, newline, carriage return and form feed. The text, not the
+    bytes, is compiled (a coding declaration in a str is ignored)."""
+    for line in data.splitlines()[:2]:
+        m = _CODING.match(line)
+        if m and m.group(1).decode("ascii", "replace").lower().replace("_", "-") not in ("utf-8", "utf8"):
+            raise CaseError(
+                f"case '{ref}': {path} declares the coding {m.group(1).decode('ascii', 'replace')!r}: a case file "
+                "must be UTF-8, so that it runs as it reads"
+            )
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CaseError(
+            f"case '{ref}': {path} is not UTF-8 (byte {exc.start}): a case file must run as it reads"
+        ) from None
+    text = text[1:] if text.startswith("\ufeff") else text  # a byte-order mark is allowed at the start
+    for i, ch in enumerate(text):
+        if ch not in _VISIBLE_WHITESPACE and unicodedata.category(ch) in ("Cc", "Cf", "Zl", "Zp"):
+            line = text.count("\n", 0, i) + 1
+            raise CaseError(
+                f"case '{ref}': {path} line {line} holds the invisible character U+{ord(ch):04X}: a case file "
+                "must read as it runs (no control, bidi or zero-width characters)"
+            )
+    return text
+
+
 def _exec_file(ref: str, path: Path, data: bytes) -> types.ModuleType:
     """Execute exactly the bytes that were hashed, as a fresh module of no package (relative imports are
     refused), with the import watch on."""
@@ -255,7 +299,8 @@ def _exec_file(ref: str, path: Path, data: bytes) -> types.ModuleType:
     module.__file__ = str(path)
     module.__package__ = ""  # no parent package: its __init__ is not hashed and never runs
     sys.modules[name] = module
-    code = _guarded(ref, f"compiling {path}", lambda: compile(data, str(path), "exec", dont_inherit=True))
+    text = readable_source(ref, path, data)
+    code = _guarded(ref, f"compiling {path}", lambda: compile(text, str(path), "exec", dont_inherit=True))
     _CASE_FILES.add(code.co_filename)
     _watch_imports()
     _guarded(ref, f"importing {path}", lambda: exec(code, module.__dict__))  # noqa: S102 - the user's case

@@ -160,16 +160,39 @@ class System:
 
     def step(self, x: Any, u: Any, xp: ArrayModule = np) -> Any:
         """Successor states ``f(x, u)``: ``(N, n), (N, m) -> (N, n)``. Under numpy the case sees read-only
-        views: dynamics that wrote into their inputs would move the certifier's cell centres."""
+        blocks of exactly ``EVAL_ROWS`` rows (:func:`in_blocks`): dynamics that wrote into their inputs
+        would move the certifier's cell centres, and a function of its batch is not a function of x."""
         if xp is np:
-            return self.step_fn(_read_only(x), _read_only(u), xp)
+            return in_blocks(self.step_fn, x, u)
         return self.step_fn(x, u, xp)
 
     def output(self, x: Any, xp: ArrayModule = np) -> Any:
-        """Outputs ``h(x)``: ``(N, n) -> (N, l)`` (read-only inputs under numpy, as for ``step``)."""
+        """Outputs ``h(x)``: ``(N, n) -> (N, l)`` (read-only blocks under numpy, as for ``step``)."""
         if xp is np:
-            return self.output_fn(_read_only(x), xp)
+            return in_blocks(self.output_fn, x)
         return self.output_fn(x, xp)
+
+
+EVAL_ROWS = 1024  # every numpy call of a case's function sees this many rows
+
+
+def in_blocks(fn, *arrays: Any) -> np.ndarray:
+    """``fn(*arrays, np)`` computed in calls of exactly EVAL_ROWS rows (the last block padded with copies
+    of its first row, the padding cut off), on read-only views. Every evaluation of the case under numpy
+    (the checks' centres, the audits, the simulator) then looks the same to the case: its value at a row
+    cannot depend on which or how many other rows share the call (spec v1.4, "What a PASS assumes")."""
+    arrays = tuple(np.asarray(a) for a in arrays)
+    n = arrays[0].shape[0] if arrays[0].ndim else 0
+    if n == EVAL_ROWS or n == 0:
+        return np.asarray(fn(*(_read_only(a) for a in arrays), np))
+    parts = []
+    for i in range(0, n, EVAL_ROWS):
+        block = tuple(a[i : i + EVAL_ROWS] for a in arrays)
+        short = EVAL_ROWS - block[0].shape[0]
+        if short:
+            block = tuple(np.concatenate([b, np.repeat(b[:1], short, axis=0)]) for b in block)
+        parts.append(np.asarray(fn(*(_read_only(b) for b in block), np))[: EVAL_ROWS - short])
+    return np.concatenate(parts)
 
 
 def _read_only(a: Any) -> np.ndarray:

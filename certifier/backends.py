@@ -121,6 +121,9 @@ _POOL: dict = {}
 
 def _worker_init(payload: Payload) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    from cases.registry import strict_imports
+
+    strict_imports()  # this process only checks: no unhashed module is imported, whatever imports it
     _POOL["payload"] = payload
     problem_for(payload)
 

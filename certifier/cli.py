@@ -235,6 +235,9 @@ def complete_verdict(code: int, record: dict) -> bool:
 
 def _work(model, manifest, json_path, junit_path, opts: Options, quiet: bool, debug: bool, record: dict) -> int:
     """Everything nsr-certify does, in the supervised child (case code runs only here)."""
+    from cases.registry import strict_imports
+
+    strict_imports()
     console = make_console()
     return guarded(
         "nsr-certify",
