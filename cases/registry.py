@@ -136,7 +136,7 @@ def _spec_of(fullname: str, path, skip=None):
     """The spec the import system would find for ``fullname`` in ``path``, asking the meta-path finders
     in order without loading anything (what ``importlib._bootstrap._find_spec`` does)."""
     for finder in list(sys.meta_path):
-        if finder is skip:
+        if finder is skip or isinstance(finder, _ImportWatch):  # locating a file is not importing it
             continue
         find = getattr(finder, "find_spec", None)
         if find is None:
