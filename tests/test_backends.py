@@ -101,6 +101,7 @@ def test_a_user_case_file_travels_as_bytes(tmp_path, cluster):
     assert problem_for(payload).tcover.grid.size > 0
 
 
+@pytest.mark.slow
 def test_a_killed_worker_does_not_change_the_report(tmp_path, cluster):
     """One worker is killed (SIGKILL, by its pid) after the third block finished: Dask reruns its tasks
     elsewhere (each carries the whole payload) and the report is the local one."""

@@ -61,6 +61,7 @@ def alive(pid: int) -> bool:
     return stat.exists() and stat.read_text().split()[2] != "Z"
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumes_to_the_same_report(tmp_path):
     model, manifest = build_linear(tmp_path)
     whole = tmp_path / "whole.json"

@@ -198,22 +198,27 @@ def test_dropping_a_leaf_term_lets_a_planted_bug_through(tmp_path, monkeypatch, 
     assert status(paths, "C3", refine=True)[0] is True, f"without {term} the certifier should (wrongly) pass C3"
 
 
-def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path):
+# Proven with the default (closed-loop) level: the planted certificates that are true. The interval and
+# linear levels prove the first five; the closed loop also the two output-radius ones (e' = 0 exactly: the
+# interface cancels). Each is checked true by dense sampling in ``test_true_planted...``.
+PROVEN = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
+PROVEN |= {"L_uh rho", "C3 (c) L_h rho + L_hh rho_hat"}
+
+
+def test_the_proven_planted_certificates_are_planted_ones():
+    assert PROVEN < set(CASES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("term", list(CASES))
+def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path, term):
     """Every uniform planted certificate is run with --refine on too: those that are false somewhere
     (the slab, the float32 K, the float64 z, the exemption radius, C0, C2) still fail; the ones the
-    interval, linear and closed-loop bounds prove are true (dense sampling in ``test_true_planted...``)."""
-    # Proven with the default (closed-loop) level: the planted certificates that are true. The interval
-    # and linear levels prove the first five; the closed loop also the two output-radius ones (e' = 0
-    # exactly: the interface cancels). Each is checked true by dense sampling below.
-    proven = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
-    proven |= {"L_uh rho", "C3 (c) L_h rho + L_hh rho_hat"}
-    got = set()
-    for term, (_fn, _weak, planted, check) in CASES.items():
-        d = tmp_path / term.replace(" ", "_").replace("/", "_")
-        paths = build_linear(d, **(_narrow_boxes() if planted == "narrow" else planted))
-        if status(paths, check, refine=True, bounds="closed-loop")[1]:
-            got.add(term)
-    assert got == proven
+    interval, linear and closed-loop bounds prove (``PROVEN``) are true (dense sampling in
+    ``test_true_planted...``). Slow tier: the full default level on every planted certificate."""
+    _fn, _weak, planted, check = CASES[term]
+    paths = build_linear(tmp_path, **(_narrow_boxes() if planted == "narrow" else planted))
+    assert status(paths, check, refine=True, bounds="closed-loop")[1] is (term in PROVEN)
 
 
 def test_true_planted_certificates_hold_on_dense_samples():
