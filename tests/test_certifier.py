@@ -195,13 +195,20 @@ def report_without_meta(path):
 def test_same_verdict_and_numbers_for_any_chunk_size_and_worker_count(tmp_path):
     """Chunk sizes 1000 and 65536, workers 1 and 2: identical JSON apart from timings (meta),
     on a certificate that fails (so worst cells and margins are compared too)."""
-    from certifier.report import build_report
+    import dataclasses
 
-    paths = build_linear(tmp_path, ignore_q=True)
+    import cases
+    from certifier.report import build_report
+    from formats.certificate import system_spec
+
+    # The source box is its initial box: a third of the pairs, still several blocks of 1000 and 65536.
+    small = dataclasses.replace(system_spec(cases.load("linear").source), states=cases.Box([-0.5], [0.5]))
+    paths = build_linear(tmp_path, ignore_q=True, source=small)
     reports = []
     for chunk, workers in ((1000, 1), (65536, 1), (1000, 2), (65536, 2)):
         loaded = load(*paths)
         out = run(loaded, Options(workers=workers, chunk_size=chunk, fail_fast=False, parallel_min_seconds=0.0))
+        assert out.backend["workers"] == workers  # several blocks: two workers really share them
         rep = build_report(loaded, out, {})
         rep.pop("meta")
         reports.append(json.dumps(rep, sort_keys=True))

@@ -249,17 +249,21 @@ def test_true_planted_certificates_hold_on_dense_samples():
 def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypatch):
     """Outputs of magnitude 1e11 round in steps of 1.5e-5 in float64: with only 1.5e-3 of (c) margin
     left, the allowance for the case's own float64 rounding (64 ulps of 1e11, twice) fails it."""
+    import dataclasses
+
     import cases
     from cases.linear import reference_networks
-    from formats.certificate import write_certificate
+    from formats.certificate import system_spec, write_certificate
     from formats.manifest import Grid
 
     f = tmp_path / "offset_case.py"
     f.write_text(OFFSET_CASE)
     pair = cases.load(f"{f}:make")
     z, k = reference_networks()
+    # The source box is its initial box (a third of the pairs): the margins depend on the steps, not the box.
+    small = dataclasses.replace(system_spec(pair.source), states=cases.Box([-0.5], [0.5]))
     paths = write_certificate(
-        tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02)
+        tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02), source=small
     )
     for refine in (False, True):
         assert status(paths, "C3", refine) == (False, False)
