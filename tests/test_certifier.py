@@ -201,7 +201,7 @@ def test_same_verdict_and_numbers_for_any_chunk_size_and_worker_count(tmp_path):
     from certifier.report import build_report
     from formats.certificate import system_spec
 
-    # The source box is its initial box: a third of the pairs, still several blocks of 1000 and 65536.
+    # The source box is its initial box (half the T-cover), still several blocks of 1000 and 65536.
     small = dataclasses.replace(system_spec(cases.load("linear").source), states=cases.Box([-0.5], [0.5]))
     paths = build_linear(tmp_path, ignore_q=True, source=small)
     reports = []

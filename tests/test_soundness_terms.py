@@ -260,7 +260,7 @@ def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypa
     f.write_text(OFFSET_CASE)
     pair = cases.load(f"{f}:make")
     z, k = reference_networks()
-    # The source box is its initial box (a third of the pairs): the margins depend on the steps, not the box.
+    # The source box is its initial box (half the T-cover): the margins depend on the steps, not the box.
     small = dataclasses.replace(system_spec(pair.source), states=cases.Box([-0.5], [0.5]))
     paths = write_certificate(
         tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02), source=small
