@@ -198,22 +198,27 @@ def test_dropping_a_leaf_term_lets_a_planted_bug_through(tmp_path, monkeypatch, 
     assert status(paths, "C3", refine=True)[0] is True, f"without {term} the certifier should (wrongly) pass C3"
 
 
-def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path):
+# Proven with the default (closed-loop) level: the planted certificates that are true. The interval and
+# linear levels prove the first five; the closed loop also the two output-radius ones (e' = 0 exactly: the
+# interface cancels). Each is checked true by dense sampling in ``test_true_planted...``.
+PROVEN = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
+PROVEN |= {"L_uh rho", "C3 (c) L_h rho + L_hh rho_hat"}
+
+
+def test_the_proven_planted_certificates_are_planted_ones():
+    assert PROVEN < set(CASES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("term", list(CASES))
+def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path, term):
     """Every uniform planted certificate is run with --refine on too: those that are false somewhere
     (the slab, the float32 K, the float64 z, the exemption radius, C0, C2) still fail; the ones the
-    interval, linear and closed-loop bounds prove are true (dense sampling in ``test_true_planted...``)."""
-    # Proven with the default (closed-loop) level: the planted certificates that are true. The interval
-    # and linear levels prove the first five; the closed loop also the two output-radius ones (e' = 0
-    # exactly: the interface cancels). Each is checked true by dense sampling below.
-    proven = {"L_x r", "L_u kappa", "L_z max(rho, rho_hat) (d)", "delta", "T-cover keep window (L_h + L_hh) r"}
-    proven |= {"L_uh rho", "C3 (c) L_h rho + L_hh rho_hat"}
-    got = set()
-    for term, (_fn, _weak, planted, check) in CASES.items():
-        d = tmp_path / term.replace(" ", "_").replace("/", "_")
-        paths = build_linear(d, **(_narrow_boxes() if planted == "narrow" else planted))
-        if status(paths, check, refine=True, bounds="closed-loop")[1]:
-            got.add(term)
-    assert got == proven
+    interval, linear and closed-loop bounds prove (``PROVEN``) are true (dense sampling in
+    ``test_true_planted...``). Slow tier: the full default level on every planted certificate."""
+    _fn, _weak, planted, check = CASES[term]
+    paths = build_linear(tmp_path, **(_narrow_boxes() if planted == "narrow" else planted))
+    assert status(paths, check, refine=True, bounds="closed-loop")[1] is (term in PROVEN)
 
 
 def test_true_planted_certificates_hold_on_dense_samples():
@@ -244,17 +249,21 @@ def test_true_planted_certificates_hold_on_dense_samples():
 def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypatch):
     """Outputs of magnitude 1e11 round in steps of 1.5e-5 in float64: with only 1.5e-3 of (c) margin
     left, the allowance for the case's own float64 rounding (64 ulps of 1e11, twice) fails it."""
+    import dataclasses
+
     import cases
     from cases.linear import reference_networks
-    from formats.certificate import write_certificate
+    from formats.certificate import system_spec, write_certificate
     from formats.manifest import Grid
 
     f = tmp_path / "offset_case.py"
     f.write_text(OFFSET_CASE)
     pair = cases.load(f"{f}:make")
     z, k = reference_networks()
+    # The source box is its initial box (half the T-cover): the margins depend on the steps, not the box.
+    small = dataclasses.replace(system_spec(pair.source), states=cases.Box([-0.5], [0.5]))
     paths = write_certificate(
-        tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02)
+        tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02), source=small
     )
     for refine in (False, True):
         assert status(paths, "C3", refine) == (False, False)
