@@ -29,7 +29,7 @@ def manifest_reference(pair: Pair, out_dir: Path) -> str:
     """The case reference as the manifest stores it: a ``file.py:attr`` path relative to the manifest's
     folder (where the certifier resolves it), anything else as given."""
     ref = pair.reference or pair.name
-    target, _, attr = ref.rpartition(":")
+    target, _, attr = (ref, ":", "make") if ref.endswith(".py") else ref.rpartition(":")  # file.py: file.py:make
     if not target.endswith(".py"):
         return ref
     rel = os.path.relpath(Path(pair.source_file).resolve(), out_dir.resolve())

@@ -106,3 +106,8 @@ def test_a_case_file_without_an_attribute_means_make(tmp_path):
     path.write_text("from cases.linear import make as _make\n\n\ndef make():\n    return _make()\n")
     pair = cases.load(str(path))
     assert pair.name == cases.load("linear").name and pair.reference == str(path)
+    from formats.certificate import manifest_reference
+
+    out = tmp_path / "cert"
+    out.mkdir()
+    assert manifest_reference(pair, out) == "../mine.py:make"  # resolved from the manifest's folder
