@@ -6,7 +6,8 @@ both on random points of the boxes and on a deterministic sample of what C2 and 
 centres with input centres, their successors, witnesses with initial-cell centres) and compares each
 output coordinate with its own a priori bound (``certifier.rounding``: any float32 evaluation against
 nsr's float64 one). A difference above it means the file means something nsr does not understand:
-bad input. No relative tolerance: a large output elsewhere cannot hide a difference, and scaling z
+bad input. onnxruntime runs twice: with its default graph optimisations (fused nodes) and with none
+(the nodes as written). No relative tolerance: a large output elsewhere cannot hide a difference, and scaling z
 down cannot make the tolerance large.
 """
 
@@ -18,7 +19,7 @@ import numpy as np
 
 from cases.system import closed_loop_step
 from formats.errors import FormatError
-from formats.model import onnxruntime_forward
+from formats.model import OPTIMISATIONS, onnxruntime_forward
 
 RANDOM_POINTS = 256
 SAMPLE_BLOCKS = 16
@@ -96,19 +97,21 @@ def crosscheck(p, model_bytes: bytes, file: str = "model.onnx", seed: int = 0) -
     mh = p.source.m
     # One onnxruntime call per point set: the z points with a fixed input, the K points as they are.
     u0 = np.broadcast_to(p.ucentres[:1], (len(Z), mh))
+    runs = []
     try:
-        z_ort, _ = onnxruntime_forward(model_bytes, Z[:, :n], Z[:, n:], u0)
-        _, k_ort = onnxruntime_forward(model_bytes, K[:, :n], K[:, n : n + nh], K[:, n + nh :])
+        for level in OPTIMISATIONS:  # the fused graph and the graph as written
+            z_ort, _ = onnxruntime_forward(model_bytes, Z[:, :n], Z[:, n:], u0, level)
+            _, k_ort = onnxruntime_forward(model_bytes, K[:, :n], K[:, n : n + nh], K[:, n + nh :], level)
+            runs += [("z", z_ort), ("K", k_ort)]
     except Exception as exc:
         raise FormatError(
             file, None, f"onnxruntime cannot run it ({type(exc).__name__}: {str(exc).splitlines()[0][:200]})"
         ) from None
     worst = 0.0
-    diffs = {}
-    for name, nsr, ort, bound in (
-        ("z", p.z.forward(Z), z_ort, p.rounding.z.deployed),
-        ("K", p.k.forward(K), k_ort, p.rounding.k.deployed),
-    ):
+    diffs = {"z": 0.0, "K": 0.0}
+    ours = {"z": (p.z.forward(Z), p.rounding.z.deployed), "K": (p.k.forward(K), p.rounding.k.deployed)}
+    for name, ort in runs:
+        nsr, bound = ours[name]
         if nsr.shape != ort.shape:
             raise FormatError(
                 file, f"output '{name}'", f"has shape {ort.shape} in onnxruntime, {nsr.shape} in nsr's reading"
@@ -123,7 +126,7 @@ def crosscheck(p, model_bytes: bytes, file: str = "model.onnx", seed: int = 0) -
                 f"onnxruntime gives {ort[i, j]!r} and nsr's reading {nsr[i, j]!r} (difference {diff[i, j]:.3g}, above the "
                 f"float32 bound {bound[j]:.3g}): the graph means something nsr does not understand",
             )
-        diffs[name] = float(np.max(diff)) if diff.size else 0.0
+        diffs[name] = max(diffs[name], float(np.max(diff)) if diff.size else 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             frac = np.where(bound[None, :] > 0, diff / bound[None, :], 0.0)
         worst = max(worst, float(np.max(frac)) if frac.size else 0.0)

@@ -23,15 +23,12 @@ import numpy as np
 
 from cases.system import Box
 from formats.errors import FormatError
-from formats.network import FLOAT32_MAX, TINY, U32, U64, Network
+from formats.network import RANGE_LIMIT, TINY, U32, U64, Affine, Layer, Network, is_identity
 
-# onnxruntime's graph optimisations may fold a scaling or a bias into the next Gemm, rounding those
-# weights once more in float32; each such extra rounding is far smaller than the gamma_k term of the
-# layer it joins, so doubling the float32 bound covers it.
+# A margin on the float32 bound. Every order and fusion onnxruntime's optimiser applies to the accepted
+# forms is bounded explicitly (see ``analyse`` and docs/formats.md, "Orders and fusions"); the factor is
+# kept on top of that, not relied on.
 FUSION = 2.0
-# Any intermediate (a partial sum included) must stay below this: half the float32 range, so that the
-# rounding on top of the bound cannot reach infinity either.
-RANGE_LIMIT = FLOAT32_MAX / 2
 
 
 @dataclass(frozen=True)
@@ -60,26 +57,52 @@ class NetworkRounding:
         }
 
 
+def _in_range(reach: np.ndarray, where: str, name: str, box: Box, file: str) -> float:
+    """The largest entry of ``reach``; FormatError unless it is below half the float32 range."""
+    top = float(np.max(reach)) if reach.size else 0.0
+    if not top < RANGE_LIMIT:  # also catches inf and NaN
+        raise FormatError(
+            file,
+            where,
+            f"can reach {top:.3g} on the boxes the checks use ({name} over {box}), beyond the float32 range: "
+            "its float32 evaluation may overflow where nsr's float64 one does not",
+        )
+    return top
+
+
+def _unfused_matmul(layer: Layer) -> bool:
+    """A MatMul (or a Gemm without bias) that onnxruntime's MatMulAddFusion may merge with a following Add."""
+    return isinstance(layer, Affine) and layer.kind in ("matmul", "gemm") and not np.any(layer.b)
+
+
 def analyse(net: Network, box: Box, name: str, file: str = "model.onnx") -> NetworkRounding:
-    """Range safety and rounding bounds of ``net`` on inputs in ``box``; FormatError when out of range."""
+    """Range safety and rounding bounds of ``net`` on inputs in ``box``; FormatError when out of range.
+
+    The float32 bound and the range check hold for nsr's order of the layers and for onnxruntime's
+    fusion of a MatMul with the bias Add after it (identities between them may be dropped first) into
+    one Gemm, whose bias then joins the sum in any position: both are bounded, the larger kept."""
     lo, hi = box.low.astype(np.float64), box.high.astype(np.float64)
     mag = np.maximum(np.abs(lo), np.abs(hi))
-    e32 = mag * U32 + TINY[U32]  # rounding the inputs to float32
+    e32 = mag * U32 + TINY[U32]  # rounding the inputs to float32: valid as they stay below the range limit
+    peak = _in_range(mag + e32, f"the inputs of {name}", name, box, file)
     e64 = np.zeros_like(mag)
-    peak = 0.0
+    pending = None  # (MatMul layer, its input's e32 and magnitude) while a bias may still fuse into it
     for i, layer in enumerate(net.layers):
-        reach = layer.magnitude(e32, mag)
-        top = float(np.max(reach)) if reach.size else 0.0
-        if not top < RANGE_LIMIT:  # also catches inf and NaN
-            where = f"node '{layer.node}'" if getattr(layer, "node", "") else f"layer {i} of {name}"
-            raise FormatError(
-                file,
-                where,
-                f"can reach {top:.3g} on the boxes the checks use ({name} over {box}), beyond the float32 range: "
-                "its float32 evaluation may overflow where nsr's float64 one does not",
-            )
-        peak = max(peak, top)
+        where = f"node '{layer.node}'" if getattr(layer, "node", "") else f"layer {i} of {name}"
+        peak = max(peak, _in_range(layer.magnitude(e32, mag), where, name, box, file))
+        fused32 = None
+        if pending is not None and isinstance(layer, Affine) and layer.kind == "bias":
+            mm, e_in, mag_in = pending
+            fused = Affine(mm.W, layer.b, "gemm", layer.node)  # W v + b, the bias summed in any order
+            peak = max(peak, _in_range(fused.magnitude(e_in, mag_in), where, name, box, file))
+            fused32 = fused.float_error(e_in, mag_in, U32)
+        if _unfused_matmul(layer):
+            pending = (layer, e32, mag)
+        elif not is_identity(layer):
+            pending = None
         e32 = layer.float_error(e32, mag, U32)
+        if fused32 is not None:
+            e32 = np.maximum(e32, fused32)
         e64 = layer.float_error(e64, mag, U64)
         lo, hi = layer.interval(lo, hi)
         mag = np.maximum(np.abs(lo), np.abs(hi))

@@ -17,6 +17,7 @@ import numpy as np
 from cases.system import Box, Lipschitz
 from formats.errors import FormatError
 from formats.files import write_json_atomic
+from formats.network import RANGE_LIMIT
 from formats.versions import MANIFEST_FORMAT, MANIFEST_VERSION, check_version
 
 # delta must be at least this: it is the margin for what the derived rounding allowances do not cover
@@ -183,18 +184,23 @@ class _Fields:
             i = int(bad[0])
             raise FormatError(self.file, f"{b._p('low')}[{i}]", f"= {lo[i]} is above high[{i}] = {hi[i]}")
         with np.errstate(over="ignore"):
-            wide = np.nonzero(~np.isfinite(hi - lo) | (np.maximum(np.abs(lo), np.abs(hi)) > MAX_COORDINATE))[0]
+            wide = np.nonzero(~np.isfinite(hi - lo) | (np.maximum(np.abs(lo), np.abs(hi)) >= MAX_COORDINATE))[0]
         if wide.size:
             i = int(wide[0])
             raise FormatError(
                 self.file,
                 b.path,
-                f"coordinate {i} reaches beyond +-{MAX_COORDINATE:g} (float64 arithmetic on it would overflow)",
+                f"coordinate {i} reaches beyond +-{MAX_COORDINATE:.6g} (half the float32 range: the networks run "
+                "in float32 on these states and inputs)",
             )
         return Box(lo, hi)
 
 
-MAX_COORDINATE = 1e150  # box coordinates beyond this make squares and products of them overflow
+# Box coordinates at or beyond half the float32 range are refused: the networks are evaluated in float32 on
+# the boxes, and a coordinate that large rounds to infinity (or leaves no room for the rounding on top).
+# Below it, rounding to float32 is finite and errs by at most u |x| + tiny. (It also keeps float64
+# arithmetic on coordinates, squares and products included, far from overflow.)
+MAX_COORDINATE = RANGE_LIMIT
 MAX_CELLS_PER_DIMENSION = 2**40  # cell indices stay exact integers in int64 and float64
 
 

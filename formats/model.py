@@ -24,7 +24,7 @@ import onnx
 from onnx import AttributeProto, TensorProto, helper, numpy_helper
 
 from formats.errors import FormatError
-from formats.network import Affine, Clamp, Layer, Network, Relu
+from formats.network import Affine, Clamp, Layer, Network, Relu, is_identity
 from formats.versions import MODEL_FORMAT, MODEL_VERSION, check_version
 
 INPUTS = ("x", "x_hat", "u_hat")
@@ -161,18 +161,22 @@ def _gemm(node: Node) -> Layer:
         raise node.refuse("Gemm with transA = 1 is not supported (the data must be the first operand)")
     if at.get("transB", 0) not in (0, 1):
         raise node.refuse(f"transB must be 0 or 1, got {at['transB']}")
-    alpha, beta = float(at.get("alpha", 1.0)), float(at.get("beta", 1.0))
-    if not (np.isfinite(alpha) and np.isfinite(beta)):
-        raise node.refuse("alpha and beta must be finite")
+    for key in ("alpha", "beta"):
+        # onnxruntime computes alpha (B v) and beta C: the unscaled B v may overflow (or lose everything
+        # to underflow) where nsr's alpha B does not. Scaled Gemms are refused, not bounded.
+        if float(at.get(key, 1.0)) != 1.0:
+            raise node.refuse(
+                f"Gemm with {key} = {at[key]!r} is not supported ({key} must be 1: fold it into the constant)"
+            )
     B = node.const(1)
     if B.ndim != 2:
         raise node.refuse(f"weight must be 2-D, got shape {list(B.shape)}")
-    W = (B.T if not at.get("transB", 0) else B) * alpha  # exact: float32 x float32 fits in float64
+    W = B.T if not at.get("transB", 0) else B
     if W.shape[1] != node.width:
         raise node.refuse(f"expects width {W.shape[1]} but receives {node.width}")
     b = np.zeros(W.shape[0])
     if 2 in node.consts:
-        b = node.vector(2, W.shape[0]) * beta
+        b = node.vector(2, W.shape[0])
     return Affine(W.copy(), b, "gemm", node.proto.name)
 
 
@@ -396,7 +400,37 @@ def _chain(file: str, graph, out_name: str, inits: dict, dims: dict[str, int], p
         layers.append(layer)
     if not any(isinstance(layer, Affine) for layer in layers):
         raise FormatError(file, f"output '{out_name}'", "has no affine layer")
+    _no_scalar_next_to_matmul(file, chain[1:], layers, inits)
     return Network(inputs=want, layers=tuple(layers)), seen
+
+
+def _neighbour(layers: list[Layer], i: int, step: int) -> int | None:
+    """The next layer from ``i`` in direction ``step`` that is not an identity (which onnxruntime may drop)."""
+    j = i + step
+    while 0 <= j < len(layers) and is_identity(layers[j]):
+        j += step
+    return j if 0 <= j < len(layers) else None
+
+
+def _no_scalar_next_to_matmul(file: str, protos: list, layers: list[Layer], inits: dict) -> None:
+    """Refuse a Mul by a one-element constant next to a MatMul or Gemm (identities between them do not
+    count). onnxruntime's MatMulScaleFusion folds such scalings, leading and trailing, into one alpha of a
+    FusedMatMul that it applies after the products: the unscaled products and partial sums may overflow,
+    or underflow and then be scaled up, where nsr's separate layers stay in range and accurate."""
+    for i, (proto, layer) in enumerate(zip(protos, layers)):
+        if proto.op_type != "Mul" or is_identity(layer):
+            continue
+        const = next(inits[name] for name in proto.input if name in inits)
+        if const.size != 1:
+            continue
+        for j in (_neighbour(layers, i, -1), _neighbour(layers, i, 1)):
+            if j is not None and protos[j].op_type in ("MatMul", "Gemm"):
+                raise FormatError(
+                    file,
+                    f"node '{proto.name}'",
+                    f"multiplies by a one-element constant next to {protos[j].op_type} '{protos[j].name}': onnxruntime "
+                    "may apply that scaling after the products (fold it into the weights instead)",
+                )
 
 
 def _nodes(file: str, graph, inits: dict, dims: dict) -> dict:
@@ -499,11 +533,19 @@ def clamp_range(net: Network) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def onnxruntime_forward(data: bytes, x: np.ndarray, xh: np.ndarray, uh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Evaluate the model with onnxruntime (float32 inputs, its default optimisations), for cross-checks."""
+OPTIMISATIONS = ("all", "none")  # onnxruntime's default graph optimisations, and none
+
+
+def onnxruntime_forward(
+    data: bytes, x: np.ndarray, xh: np.ndarray, uh: np.ndarray, optimisation: str = "all"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Evaluate the model with onnxruntime (float32 inputs), for cross-checks; ``optimisation`` "all" is
+    its default (ORT_ENABLE_ALL, which fuses nodes), "none" is ORT_DISABLE_ALL (the nodes as written)."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
+    level = ort.GraphOptimizationLevel
+    opts.graph_optimization_level = {"all": level.ORT_ENABLE_ALL, "none": level.ORT_DISABLE_ALL}[optimisation]
     opts.intra_op_num_threads = 1
     opts.log_severity_level = 3
     sess = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])

@@ -22,6 +22,10 @@ import numpy as np
 U64 = 2.0**-53  # unit roundoff of float64
 U32 = 2.0**-24  # unit roundoff of float32
 FLOAT32_MAX = float(np.finfo(np.float32).max)
+# Every value a float32 evaluation forms (inputs, products, partial sums of any order) must stay below
+# this: half the float32 range, so that the rounding on top of a bound cannot reach infinity either,
+# and rounding an input to float32 stays finite with |float32(x) - x| <= u |x| + tiny.
+RANGE_LIMIT = FLOAT32_MAX / 2
 # Smallest normal numbers: an underflowing operation errs by at most this much in absolute terms, also
 # where the runtime flushes subnormals to zero (onnxruntime may).
 TINY = {U32: 2.0**-126, U64: 2.0**-1022}
@@ -131,6 +135,19 @@ class Clamp:
 
 
 Layer = Affine | Relu | Clamp
+
+
+def is_identity(layer: Layer) -> bool:
+    """Whether ``layer`` is exactly ``v -> v`` (an Add or Sub of zeros, a Mul by ones, an unbounded clamp):
+    onnxruntime's NoopElimination may remove such a node, making its neighbours adjacent."""
+    if isinstance(layer, Affine):
+        W = layer.W
+        return W.shape[0] == W.shape[1] and bool(np.all(W == np.eye(W.shape[0])) and np.all(layer.b == 0))
+    if isinstance(layer, Clamp):
+        return bool(np.all(layer.low == -np.inf) and np.all(layer.high == np.inf))
+    return False
+
+
 BLOCK = 1024
 
 
