@@ -19,6 +19,8 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from onnx import helper, numpy_helper
 from test_model_strict import f32, model_of, refused
 
@@ -275,3 +277,65 @@ def test_the_shipped_examples_use_only_kept_forms(name):
     ops = {n.op_type for n in m.graph.node}
     assert ops <= {"Concat", "Gemm", "Relu", "Max", "Min"}, ops
     assert not [a for n in m.graph.node for a in n.attribute if a.name in ("alpha", "beta")]
+
+
+# ------------------------------------------------------------------------------------------ fuzz
+
+
+@st.composite
+def scaled_chains(draw):
+    """Well-formed K chains whose first layer is a scaled form (a Gemm with alpha, a scalar Mul before or
+    after a MatMul, the weights divided by the scale) or a tiny-weight Gemm, on boxes up to 2**128."""
+    form = draw(st.sampled_from(["alpha", "mul_matmul", "matmul_mul", "tiny"]))
+    s = draw(st.sampled_from([2.0**-126, 2.0**-126, 2.0**-60, 0.5, 3.0]))
+    o = draw(st.integers(1, 3))
+    mag = st.floats(2.0, 3.9) if form != "tiny" else st.floats(0.5, 4.0)
+    W = np.array([draw(mag) * draw(st.sampled_from([-1.0, 1.0])) for _ in range(3 * o)]).reshape(o, 3)
+    b = f32([draw(st.floats(-1, 1, width=32)) for _ in range(o)])
+    inits = {"Wz": f32([[1.0, -1.0]]), "b": b, "W2": np.ones((1, o), np.float32)}
+    if form == "alpha":
+        inits["B"] = f32(W / s)
+        first = [helper.make_node("Gemm", ["kc", "B", "b"], ["h"], name="kg", transB=1, alpha=s)]
+    elif form == "tiny":
+        inits["B"] = f32(W * 2.0**-100)
+        first = [helper.make_node("Gemm", ["kc", "B", "b"], ["h"], name="kg", transB=1)]
+    else:
+        inits["s"], inits["B"] = f32(s), f32(W.T / s)
+        pre = form == "mul_matmul"
+        first = [
+            helper.make_node("Mul", ["kc", "s"] if pre else ["m", "s"], ["sc"] if pre else ["p"], name="kmul"),
+            helper.make_node("MatMul", ["sc", "B"] if pre else ["kc", "B"], ["p"] if pre else ["m"], name="kmm"),
+            helper.make_node("Sub", ["p", "b"], ["h"], name="ksub"),
+        ]
+        if not pre:
+            first = [first[1], first[0], first[2]]
+    k_nodes = [
+        *first,
+        helper.make_node("Relu", ["h"], ["r"], name="krelu"),
+        helper.make_node("Gemm", ["r", "W2"], ["K"], name="kout", transB=1),
+    ]
+    z = [helper.make_node("Gemm", ["zc", "Wz"], ["z"], name="zg", transB=1)]
+    scale = draw(st.sampled_from([1.0, 1.0, 2.0**100, 2.0**126, 2.0**128]))
+    return model_of(z, k_nodes, inits), scale
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(scaled_chains())
+def test_fuzz_scaled_forms_are_refused_or_agree_with_onnxruntime_at_every_corner(model_and_scale):
+    """nsr refuses the file (or its box), or onnxruntime, with its default optimisations and with none,
+    agrees with nsr's reading within the float32 bound on random points and on every corner and edge."""
+    model, scale = model_and_scale
+    data = model.SerializeToString()
+    try:
+        _, k, _, _ = parse_model(data)
+        bound = analyse(k, Box(-scale * np.ones(3), scale * np.ones(3)), "K").deployed
+    except FormatError as err:
+        assert "\n" not in str(err)
+        return
+    grid = np.stack(np.meshgrid(*[[-1.0, -0.5, 0.0, 0.5, 1.0]] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = scale * np.concatenate([np.random.default_rng(0).uniform(-1, 1, (100, 3)), grid])
+    ours = k.forward(pts)
+    for level in ("all", "none"):
+        with np.errstate(over="ignore"):
+            _, ort = onnxruntime_forward(data, pts[:, :1], pts[:, 1:2], pts[:, 2:3], level)
+        assert np.all(np.abs(ours - ort) <= bound), (level, ours[~(np.abs(ours - ort) <= bound)][:3], bound)

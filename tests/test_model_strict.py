@@ -195,21 +195,49 @@ def _layer(draw, prefix: str, i: int, cur: str, width: int, inits: dict):
     """One random node (sometimes malformed); returns (nodes, new tensor, new width)."""
     out = f"{prefix}{i}"
     ops = ["Gemm", "Gemm", "MatMul", "Add", "Sub", "Mul", "Relu", "Relu", "Clip", "Max", "Min"]
-    kind = "Gemm" if i == 0 and draw(st.booleans()) else draw(st.sampled_from([*ops * 4, "ClipAttr"]))
+    first = draw(st.sampled_from(["Gemm", "Gemm", *SCALED, None])) if i == 0 else None
+    kind = first or draw(st.sampled_from([*ops * 4, "ClipAttr", *SCALED * 4]))
     name = f"{prefix}n{i}"
     val = st.floats(-4, 4, allow_nan=False, width=32)
+    if kind in SCALED:  # a scalar Mul next to a MatMul, the weights divided by it (issue 16)
+        s = draw(st.sampled_from(SCALES))
+        inits[f"{name}s"] = np.array(s, np.float32).reshape(draw(st.sampled_from([(), (1,), (1, 1)])))
+        o = draw(st.integers(1, 4))
+        big = st.floats(2, 3.9).map(lambda v: v * draw(st.sampled_from([-1.0, 1.0])))  # so v W / s can overflow
+        W = np.array(draw(st.lists(big, min_size=o * width, max_size=o * width))).reshape(width, o)
+        inits[f"{name}W"] = (W / s).astype(np.float32)
+        mul = [cur, f"{name}s"] if draw(st.booleans()) else [f"{name}s", cur]
+        if kind == "ScaleMatMul":
+            nodes = [helper.make_node("Mul", mul, [f"{out}m"], name=f"{name}mul")]
+            nodes.append(helper.make_node("MatMul", [f"{out}m", f"{name}W"], [f"{out}p"], name=name))
+        else:
+            nodes = [helper.make_node("MatMul", [cur, f"{name}W"], [f"{out}m"], name=name)]
+            nodes.append(
+                helper.make_node(
+                    "Mul", [f"{out}m", mul[1] if mul[0] == cur else mul[0]], [f"{out}p"], name=f"{name}mul"
+                )
+            )
+        inits[f"{name}b"] = np.full((o,), draw(val), np.float32)
+        nodes.append(
+            helper.make_node(draw(st.sampled_from(["Sub", "Add"])), [f"{out}p", f"{name}b"], [out], name=f"{name}b")
+        )
+        return nodes, out, o
     if kind in ("Gemm", "MatMul"):
         o = draw(st.integers(1, 4))
         trans = draw(st.sampled_from([0, 1])) if kind == "Gemm" else 0
         shape = (o, width) if trans else (width, o)
         W = np.array(draw(st.lists(val, min_size=o * width, max_size=o * width)), np.float32).reshape(shape)
+        W = W * np.float32(draw(st.sampled_from([1.0, 1.0, 2.0**-100])))  # tiny weights admit huge boxes
         inits[f"{name}W"] = W
         ins = [cur, f"{name}W"]
         attrs = {}
         if kind == "Gemm":
             attrs = {"transB": trans}
             if draw(st.booleans()):
-                attrs["alpha"] = draw(st.sampled_from([1.0, 0.5, -2.0, 0.3]))
+                attrs["alpha"] = draw(st.sampled_from([1.0, 0.5, -2.0, 0.3, *SCALES]))
+                if attrs["alpha"] < 1e-30:  # weights large enough that B v can overflow
+                    W = (np.where(W < 0, -1.0, 1.0) * np.clip(np.abs(W), 2.0, 3.9)).astype(np.float32)
+                inits[f"{name}W"] = (W / np.float32(attrs["alpha"])).astype(np.float32)  # alpha B is W
             if draw(st.booleans()):
                 bshape = draw(st.sampled_from([(o,), (1, o), (), (1,)] * 3 + [(2, o)]))
                 inits[f"{name}b"] = np.full(bshape, draw(val), np.float32)
@@ -238,6 +266,12 @@ def _layer(draw, prefix: str, i: int, cur: str, width: int, inits: dict):
     return [helper.make_node("Clip", ins, [out], name=name)], out, width
 
 
+SCALED = ("ScaleMatMul", "MatMulScale")
+SCALES = [2.0**-126] * 3 + [2.0**-60, 0.5, 3.0, 2.0**60]
+# Input boxes [-scale, scale]: ordinary, large, and near (or past) half the float32 range.
+BOX_SCALES = [1.0] * 4 + [2.0**60, 2.0**100, 2.0**126, 2.0**128, 2.0**128]
+
+
 @st.composite
 def random_models(draw):
     inits: dict = {}
@@ -264,33 +298,38 @@ def random_models(draw):
                 list(inits[name].shape) or [1],
             )
         ]
-    return model_of(chains[0], chains[1], inits, opset=opset, sparse=sparse)
+    return model_of(chains[0], chains[1], inits, opset=opset, sparse=sparse), draw(st.sampled_from(BOX_SCALES))
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(random_models())
-def test_fuzz_either_refused_or_agreeing_with_onnxruntime_within_the_float32_bound(model):
+def test_fuzz_either_refused_or_agreeing_with_onnxruntime_within_the_float32_bound(model_and_scale):
+    """On random points, every corner and the points of every edge of the box, with onnxruntime's
+    default graph optimisations and with none: a file nsr reads agrees within the bound everywhere."""
+    model, scale = model_and_scale
     data = model.SerializeToString()
     try:
         z, k, dims, _ = parse_model(data)
     except FormatError as err:
         assert "\n" not in str(err)
         return
-    box = Box(-np.ones(3), np.ones(3))
+    box = Box(-scale * np.ones(3), scale * np.ones(3))
     try:
-        rz, rk = analyse(z, Box(-np.ones(2), np.ones(2)), "z"), analyse(k, box, "K")
+        rz, rk = analyse(z, Box(-scale * np.ones(2), scale * np.ones(2)), "z"), analyse(k, box, "K")
     except FormatError:
         return  # refused as out of float32 range
     rng = np.random.default_rng(0)
-    pts = rng.uniform(-1, 1, (200, 3))
-    try:
-        zo, ko = onnxruntime_forward(data, pts[:, :1], pts[:, 1:2], pts[:, 2:3])
-    except Exception:
-        return  # nsr refuses what onnxruntime cannot run (certifier.crosscheck: bad input)
+    grid = np.stack(np.meshgrid(*[[-1.0, -0.5, 0.0, 0.5, 1.0]] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = scale * np.concatenate([rng.uniform(-1, 1, (200, 3)), grid])
     zn, kn = z.forward(pts[:, :2]), k.forward(pts)
-    assert zn.shape == zo.shape and kn.shape == ko.shape
-    assert np.all(np.abs(zn - zo) <= rz.deployed), (np.max(np.abs(zn - zo)), rz.deployed)
-    assert np.all(np.abs(kn - ko) <= rk.deployed), (np.max(np.abs(kn - ko)), rk.deployed)
+    for level in ("all", "none"):
+        try:
+            zo, ko = onnxruntime_forward(data, pts[:, :1], pts[:, 1:2], pts[:, 2:3], level)
+        except Exception:
+            return  # nsr refuses what onnxruntime cannot run (certifier.crosscheck: bad input)
+        assert zn.shape == zo.shape and kn.shape == ko.shape
+        assert np.all(np.abs(zn - zo) <= rz.deployed), (level, np.max(np.abs(zn - zo)), rz.deployed)
+        assert np.all(np.abs(kn - ko) <= rk.deployed), (level, np.max(np.abs(kn - ko)), rk.deployed)
 
 
 def test_the_float32_bound_holds_where_float32_loses_most():
