@@ -10,7 +10,9 @@ of it is exactly onnxruntime's: it runs ``onnx.checker`` first, refuses default-
 (the older Clip, Max and Min read their bounds differently), every op outside the table, every
 attribute its reader does not know, arities other than the op's, sparse initializers, external data,
 initializers that are also graph inputs, non-float32 constants, constants whose broadcast would change
-a shape, tensors produced twice, and nodes or outputs off the two chains. See docs/formats.md.
+a shape, tensors produced twice, and nodes or outputs off the two chains. It also refuses the forms
+whose float32 order onnxruntime's optimiser may change in ways nsr does not bound: Gemm alpha or beta
+other than 1, a one-element Mul next to a MatMul or Gemm (docs/formats.md, "Orders and fusions").
 """
 
 from __future__ import annotations
