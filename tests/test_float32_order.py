@@ -339,3 +339,20 @@ def test_fuzz_scaled_forms_are_refused_or_agree_with_onnxruntime_at_every_corner
         with np.errstate(over="ignore"):
             _, ort = onnxruntime_forward(data, pts[:, :1], pts[:, 1:2], pts[:, 2:3], level)
         assert np.all(np.abs(ours - ort) <= bound), (level, ours[~(np.abs(ours - ort) <= bound)][:3], bound)
+
+
+def test_the_cross_check_also_runs_the_graph_as_written(linear_cert, monkeypatch):
+    """A file whose unoptimised graph (ORT_DISABLE_ALL) means something else is caught too."""
+    import certifier.crosscheck as X
+    from certifier.engine import Options, run
+    from certifier.load import load
+
+    real = X.onnxruntime_forward
+
+    def skewed(data, x, xh, uh, level="all"):
+        z, k = real(data, x, xh, uh, level)
+        return z, (k + 1e-3 if level == "none" else k)
+
+    monkeypatch.setattr(X, "onnxruntime_forward", skewed)
+    with pytest.raises(FormatError, match=r"output 'K'\[0\]"):
+        run(load(*linear_cert), Options(workers=1))

@@ -289,8 +289,8 @@ def test_a_small_difference_in_z_is_caught_whatever_the_scale(linear_cert, monke
 
     real = X.onnxruntime_forward
 
-    def skewed(data, x, xh, uh):
-        z, k = real(data, x, xh, uh)
+    def skewed(data, x, xh, uh, level="all"):
+        z, k = real(data, x, xh, uh, level)
         return z + 1e-5, k
 
     monkeypatch.setattr(X, "onnxruntime_forward", skewed)
@@ -308,8 +308,8 @@ def test_onnxruntime_is_compared_where_the_checks_look(linear_cert, monkeypatch)
     real = X.onnxruntime_forward
     seen = {}
 
-    def skewed(data, x, xh, uh):
-        z, k = real(data, x, xh, uh)
+    def skewed(data, x, xh, uh, level="all"):
+        z, k = real(data, x, xh, uh, level)
         if "c" not in seen:  # the first cell centre the sample takes
             from certifier.engine import plan
 
