@@ -380,8 +380,8 @@ def test_onnxruntime_disagreement_is_bad_input(linear_cert, monkeypatch):
 
     real = X.onnxruntime_forward
 
-    def skewed(data, x, xh, uh):
-        z, k = real(data, x, xh, uh)
+    def skewed(data, x, xh, uh, level="all"):
+        z, k = real(data, x, xh, uh, level)
         return z, k + 0.01
 
     monkeypatch.setattr(X, "onnxruntime_forward", skewed)
