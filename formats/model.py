@@ -297,6 +297,15 @@ def _initializers(file: str, graph) -> dict[str, np.ndarray]:
             raise FormatError(file, where, f"must be float32, got {arr.dtype}")
         if not np.all(np.isfinite(arr)):
             raise FormatError(file, where, "holds NaN or infinite values")
+        tiny = (arr != 0) & (np.abs(arr) < np.finfo(np.float32).tiny)
+        if np.any(tiny):  # a runtime with denormals-are-zero reads them as 0: w v is lost whole, |w| |v| <= 1
+            i = int(np.flatnonzero(tiny)[0])
+            raise FormatError(
+                file,
+                where,
+                f"holds the subnormal float32 {float(arr.flat[i])!r} at flat index {i}: constants must be 0 or "
+                "normal (a runtime that treats subnormals as zero computes another network)",
+            )
         inits[t.name] = arr.astype(np.float64)
     return inits
 
@@ -340,7 +349,14 @@ def _model_level(file: str, model) -> None:
     ops = [o for o in model.opset_import if o.domain in ("", "ai.onnx")]
     if not ops:
         raise FormatError(file, "opset_import", "has no default-domain opset")
-    version = max(o.version for o in ops)
+    if len(ops) > 1:  # onnxruntime may take another entry than nsr: each op's meaning depends on the one used
+        raise FormatError(
+            file,
+            "opset_import",
+            f"names the default domain {len(ops)} times (versions {', '.join(str(o.version) for o in ops)}): "
+            "exactly one is allowed",
+        )
+    version = ops[0].version
     newest = onnx.defs.onnx_opset_version()
     if version < MIN_OPSET:
         raise FormatError(file, "opset_import", f"opset {version} is below {MIN_OPSET} (re-export with opset >= 13)")
