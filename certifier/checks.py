@@ -348,17 +348,10 @@ def best_witnesses(p: Problem, c: np.ndarray, wper: int, hw: np.ndarray | None =
         Wc = W[w0 : w0 + wper]
         z = p.zval(np.tile(Wc, (len(c), 1)), np.repeat(c, len(Wc), axis=0)).reshape(len(c), len(Wc))
         err = np.max(np.abs(hw[None, w0 : w0 + wper, :] - hc[:, None, :]), axis=2)
-        mz = z - zr - dl - M.arithmetic(z, zr, dl)
+        mz = M.total(M.initial_z_terms(z, zr, dl))
         if p.refine is not None:  # spec v1.2: the tighter of L_z r' and z's interval / linear bound
             mz = _initial_z_bounds(p, Wc, c, z, mz)
-        mh = (
-            p.eps
-            - dl
-            - err
-            - hr
-            - (w_round[None, w0 : w0 + wper] + c_round[:, None])
-            - M.arithmetic(p.eps, dl, err, hr)
-        )
+        mh = M.total(M.initial_output_terms(p.eps, dl, err, hr, w_round[None, w0 : w0 + wper] + c_round[:, None]))
         bad = ~np.isfinite(z) | ~np.isfinite(err)
         nonfinite += int(bad.sum())
         score = np.where(bad, -np.inf, np.minimum(mz, mh))
@@ -395,6 +388,32 @@ def _initial_z_bounds(p: Problem, W: np.ndarray, c: np.ndarray, z: np.ndarray, m
     out = mz.copy()
     out[ci, wi] = np.fmax(mz[ci, wi], better)
     return out
+
+
+def initial_breakdown(p: Problem, c: np.ndarray, w: np.ndarray) -> dict:
+    """C2's margin at one (initial cell centre ``c``, witness ``w``) as its terms: the part that binds (z or
+    the outputs) with the same term functions as ``best_witnesses`` (rows are evaluated independently
+    of their batch, so the values are the check's)."""
+    c, w = np.asarray(c, np.float64)[None, :], np.asarray(w, np.float64)[None, :]
+    hw, hc = p.target.output(w, np), p.source.output(c, np)
+    zr, hr, dl = M.initial_z_radius(p), M.initial_output_radius(p), M.delta(p)
+    z = p.zval(w, c)
+    err = np.max(np.abs(hw - hc), axis=1)
+    tz = M.initial_z_terms(z, zr, dl)
+    th = M.initial_output_terms(p.eps, dl, err, hr, M.case_rounding(hw, w) + M.case_rounding(hc, c))
+    mz, mh = M.total(tz), M.total(th)
+    if p.refine is not None:
+        mz = _initial_z_bounds(p, w, c, z[:, None], mz[:, None])[:, 0]
+    part, terms, margin = ("z", tz, float(mz[0])) if mz[0] <= mh[0] else ("output", th, float(mh[0]))
+    signed = {k: float(v[0]) if np.ndim(v) else float(v) for k, v in terms.items()}
+    by_terms = float(M.total(signed))
+    return {
+        "part": part,
+        "signed": signed,
+        "margin": by_terms,
+        "decided_by": "these terms" if by_terms == margin else "a tighter bound than these terms",
+        "other_part_margin": float(mh[0] if part == "z" else mz[0]),
+    }
 
 
 def check_c2(p: Problem, chunk: int) -> CheckResult:
@@ -439,6 +458,10 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
                 for i in order
             )
             worst[group] = sorted(rows, key=lambda r: r["key"])[:WORST]
+    for rows in worst.values():  # the kept failing rows' margins as terms (a few evaluations)
+        for row in rows:
+            if row["status"] != "pass" and np.isfinite(row["margin"]):
+                row["terms"] = initial_breakdown(p, np.array(row["centre"]), np.array(row["best_witness"]))
     res.counts = {
         "initial_cells": int(n_cells),
         "witnesses": int(len(W)),
@@ -527,16 +550,16 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         finite_k = np.isfinite(row_max_abs(k))
         finite_y, finite_yh = np.isfinite(y_mag), np.isfinite(yh_mag)
         room = row_min(np.minimum(y - X_low, X_high - y))
-        mb = room - rho - dl - y_round - M.arithmetic(room, rho, dl, y_mag, X_mag)
-        mb = np.where(finite_k & finite_y, mb, np.nan)
+        terms = {"b_domain": M.domain_terms(room, rho, dl, y_round, y_mag, X_mag)}
+        mb = np.where(finite_k & finite_y, M.total(terms["b_domain"]), np.nan)
         hy, hyh = t.output(y, np), s.output(yh, np)
         err = row_max_abs(hy - hyh)
         out_round = M.case_rounding(hy, y) + Lh * y_round + M.case_rounding(hyh, yh) + Lhh * yh_round
-        mc = p.eps - dl - err - orad - out_round - M.arithmetic(p.eps, dl, err, orad, row_max_abs(hy), row_max_abs(hyh))
-        mc = np.where(finite_k & finite_y & finite_yh & np.isfinite(err), mc, np.nan)
+        terms["c_output"] = M.output_terms(p.eps, dl, err, orad, out_round, row_max_abs(hy), row_max_abs(hyh))
+        mc = np.where(finite_k & finite_y & finite_yh & np.isfinite(err), M.total(terms["c_output"]), np.nan)
         zy = p.zval(y, yh)
-        md = zy - zrad - dl - Lz * np.maximum(y_round, yh_round) - M.arithmetic(zy, zrad, dl)
-        md = np.where(finite_k & np.isfinite(zy), md, np.nan)
+        terms["d_relation"] = M.relation_terms(zy, zrad, dl, y_round, yh_round, Lz)
+        md = np.where(finite_k & np.isfinite(zy), M.total(terms["d_relation"]), np.nan)
         # A genuine counterexample: the centre pair is in R, its source successor stays in Xh and
         # the radius-free check fails there.
         genuine = (zc[ci] >= 0) & (cerr[ci] <= p.eps) & np.all((yh >= S_low) & (yh <= S_high), axis=1)
@@ -553,8 +576,8 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
                 failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
         for name, (margin, failed, viol) in checks.items():
 
-            def row(i, k, status, margin=margin, ci=ci, uj=uj, x=x, xh=xh):  # used at once, in this loop
-                return {
+            def row(i, k, status, margin=margin, ci=ci, uj=uj, x=x, xh=xh, name=name, terms=terms):  # used at once
+                out = {
                     "key": (k, tuple(int(v) for v in idx[ci[i]]), int(uj[i])),
                     "x": x[i].tolist(),
                     "x_hat": xh[i].tolist(),
@@ -564,6 +587,9 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
                     "margin": float(margin[i]),
                     "status": status,
                 }
+                if status != "pass":
+                    out["terms"] = M.breakdown(p, name, terms[name], i, r, r, p.rho, _kappa, "lipschitz", out["margin"])
+                return out
 
             st.tally(name).record(
                 margin,

@@ -49,9 +49,15 @@ def step_radii(p, r: float) -> tuple[float, float, float]:
 # rho_u over the input's (each system's constants bound its own coordinates' distances).
 
 
+def kappa_lipschitz_parts(p, rx, rxh, ru):
+    """kappa's two summands by K's Lipschitz bound: (L_K max(r_x, r_xh, rho_u), K's rounding)."""
+    return p.LK * np.maximum(np.maximum(rx, rxh), ru), k_rounding(p)
+
+
 def leaf_kappa_lipschitz(p, rx, rxh, ru):
     """kappa from K's Lipschitz bound: L_K max(r_x, r_xh, rho_u) + K's rounding."""
-    return p.LK * np.maximum(np.maximum(rx, rxh), ru) + k_rounding(p)
+    lip, rounding = kappa_lipschitz_parts(p, rx, rxh, ru)
+    return lip + rounding
 
 
 def leaf_kappa_interval(p, k: np.ndarray, klo: np.ndarray, khi: np.ndarray) -> np.ndarray:
@@ -63,11 +69,16 @@ def leaf_kappa_interval(p, k: np.ndarray, klo: np.ndarray, khi: np.ndarray) -> n
     return np.nextafter(reach * (1 + 4 * EPS), np.inf) + k_rounding(p)
 
 
+def successor_radius_parts(p, rx, rxh, ru, kappa):
+    """The summands of rho and rho_hat: ((L_x r_x, L_u kappa), (L_xh r_xh, L_uh rho_u))."""
+    t, s = p.target.lipschitz, p.source.lipschitz
+    return (t.x * rx, t.u * kappa), (s.x * rxh, s.u * ru)
+
+
 def leaf_successor_radii(p, rx, rxh, ru, kappa):
     """rho = L_x r_x + L_u kappa (target successor); rho_hat = L_xh r_xh + L_uh rho_u (source successor)."""
-    rho = p.target.lipschitz.x * rx + p.target.lipschitz.u * kappa
-    rhoh = p.source.lipschitz.x * rxh + p.source.lipschitz.u * ru
-    return rho, rhoh
+    (x_part, u_part), (xh_part, uh_part) = successor_radius_parts(p, rx, rxh, ru, kappa)
+    return x_part + u_part, xh_part + uh_part
 
 
 def leaf_out_radius(p, rx, rxh):
@@ -140,6 +151,119 @@ def keep_window(eps: float, target_lip, source_lip, r: float) -> float:
 def delta(p) -> float:
     """The numerical safety margin kept on every comparison."""
     return p.delta
+
+
+# ----------------------------------------------------------------------------- margins as signed terms
+# Each margin is built as an ordered dict of signed terms and added left to right by ``total``: a - b is
+# a + (-b) exactly in IEEE arithmetic, so the report's breakdown of a margin is the margin bit for bit.
+
+
+def total(terms: dict):
+    """A margin from its signed terms, added left to right (exactly the chain of subtractions)."""
+    values = iter(terms.values())
+    out = next(values)
+    for v in values:
+        out = out + v
+    return out
+
+
+def domain_terms(room, rho, dl, y_round, y_mag, X_mag) -> dict:
+    """C3 (b): the target successor's room to X's faces - rho - delta - y's case rounding - arithmetic."""
+    return {
+        "room": room,
+        "successor_radius": -rho,
+        "delta": -dl,
+        "case_rounding": -y_round,
+        "arithmetic": -arithmetic(room, rho, dl, y_mag, X_mag),
+    }
+
+
+def output_terms(eps, dl, err, orad, out_round, hy_mag, hyh_mag) -> dict:
+    """C3 (c): epsilon - delta - ||h(y) - hh(yh)|| - (L_h rho + L_hh rho_hat) - the outputs' case rounding
+    - arithmetic."""
+    return {
+        "epsilon": eps,
+        "delta": -dl,
+        "output_error": -err,
+        "output_radius": -orad,
+        "case_rounding": -out_round,
+        "arithmetic": -arithmetic(eps, dl, err, orad, hy_mag, hyh_mag),
+    }
+
+
+def relation_terms(zy, zrad, dl, y_round, yh_round, Lz) -> dict:
+    """C3 (d) by Lipschitz: z(y, yh) - (L_z max(rho, rho_hat) + z's rounding) - delta - L_z times the
+    successors' case rounding - arithmetic."""
+    return {
+        "z_successor": zy,
+        "z_radius": -zrad,
+        "delta": -dl,
+        "case_rounding": -(Lz * np.maximum(y_round, yh_round)),
+        "arithmetic": -arithmetic(zy, zrad, dl),
+    }
+
+
+def initial_z_terms(z, zr, dl) -> dict:
+    """C2's z part: z(x0, c_k) - (L_z r'_k + z's rounding) - delta - arithmetic."""
+    return {"z_centre": z, "z_radius": -zr, "delta": -dl, "arithmetic": -arithmetic(z, zr, dl)}
+
+
+def initial_output_terms(eps, dl, err, hr, rounding) -> dict:
+    """C2's output part: epsilon - delta - ||h(x0) - hh(c_k)|| - L_hh r'_k - the case rounding - arithmetic."""
+    return {
+        "epsilon": eps,
+        "delta": -dl,
+        "output_error": -err,
+        "output_radius": -hr,
+        "case_rounding": -rounding,
+        "arithmetic": -arithmetic(eps, dl, err, hr),
+    }
+
+
+RADIUS_TERM = {"b_domain": "successor_radius", "c_output": "output_radius", "d_relation": "z_radius"}
+
+
+def radius_breakdown(p, check: str, rx: float, rxh: float, ru: float, kappa: float) -> dict:
+    """What C3's radius term (``RADIUS_TERM[check]``) is made of for one row, by where it comes from, each
+    >= 0 in the margin's units (they add up to the term up to rounding): the cell's state half-widths
+    (L_x r_x, L_xh r_xh), its input half-width (L_uh rho_u), kappa's variation of K over the cell (L_u
+    (kappa - K's rounding)) and the networks' rounding. rho and rho_hat enter (b) with weight 1, (c) as
+    ``successor_output_radius`` and (d) as ``leaf_successor_z_radius`` (only the larger of the two)."""
+    (x_part, u_part), (xh_part, uh_part) = successor_radius_parts(p, rx, rxh, ru, kappa)
+    rho, rhoh = x_part + u_part, xh_part + uh_part
+    kr = k_rounding(p)
+    k_var = u_part * (kappa - kr) / kappa if kappa > 0 else 0.0  # L_u times K's variation
+    extra = 0.0
+    if check == "b_domain":
+        w, wh = 1.0, 0.0
+    elif check == "c_output":
+        w, wh = successor_output_radius(p, 1.0, 0.0), successor_output_radius(p, 0.0, 1.0)
+    else:
+        w, wh = (p.Lz, 0.0) if rho >= rhoh else (0.0, p.Lz)
+        extra = z_rounding(p)
+    return {
+        "state_half_widths": w * x_part + wh * xh_part,
+        "input_half_width": wh * uh_part,
+        "kappa": w * k_var,
+        "network_rounding": w * (u_part - k_var) + extra,
+    }
+
+
+def breakdown(p, check: str, terms: dict, i: int, rx, rxh, ru, kappa, kappa_bound: str, margin: float) -> dict:
+    """A worst row's margin as the check computed it: its signed terms (``terms`` at row ``i``; they add up
+    to the margin with ``total``), what the radius term is made of, and how kappa was bounded. When the
+    reported ``margin`` came from a tighter bound than these terms (refinement), ``decided_by`` says so."""
+    signed = {k: float(v[i]) if np.ndim(v) else float(v) for k, v in terms.items()}
+    by_terms = float(total(signed))
+    rx, rxh, ru, kappa = float(rx), float(rxh), float(ru), float(kappa)
+    same = by_terms == margin or (np.isnan(by_terms) and np.isnan(margin))
+    return {
+        "signed": signed,
+        "margin": by_terms,
+        "decided_by": "these terms" if same else "a tighter bound than these terms",
+        "radius": radius_breakdown(p, check, rx, rxh, ru, kappa),
+        "kappa": {"value": kappa, "bound": kappa_bound, "widest": "input" if ru >= max(rx, rxh) else "state"},
+    }
 
 
 # ----------------------------------------------------------------------------- rounding allowances

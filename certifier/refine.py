@@ -424,7 +424,14 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
             st.failures.append(np.concatenate([x[bad], xh[bad], uh[bad]], axis=1)[:collect])
     fi = np.nonzero(final)[0]
     if len(fi):
-        _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref)
+        kbound = ("lipschitz", "interval", "linear")
+
+        def explain(name: str, j: int, margin: float) -> dict:
+            """Leaf row ``j``'s margin as the terms of its Lipschitz-form bound with its kappa."""
+            terms = ev.terms(rx, rxh, ru, kappa, np.array([j]))[name]
+            return M.breakdown(p, name, terms, 0, rx[j], rxh[j], ru[j], kappa[j], kbound[kwin[j]], margin)
+
+        _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref, explain)
     return l2, i2
 
 
@@ -527,29 +534,29 @@ class _Pair:
         self.zy = p.zval(y, yh)
         self.finite_d = finite_k & np.isfinite(self.zy)
 
-    def margins(self, rx, rxh, ru, kappa, rows=None):
-        """(mb, mc, md, z(y, yh), room, output error) on ``rows`` (all when None)."""
+    def terms(self, rx, rxh, ru, kappa, rows=None) -> dict:
+        """The signed terms of (b), (c) and the Lipschitz (d) on ``rows`` (all when None)."""
         p = self.p
         sel = slice(None) if rows is None else rows
         rho, rhoh = M.leaf_successor_radii(p, rx[sel], rxh[sel], ru[sel], kappa[sel])
         dl = M.delta(p)
         room, err, zy = self.room[sel], self.err[sel], self.zy[sel]
-        mb = room - rho - dl - self.y_round[sel] - M.arithmetic(room, rho, dl, self.y_mag[sel], self.X_mag)
-        mb = np.where(self.finite_b[sel], mb, np.nan)
         orad = M.successor_output_radius(p, rho, rhoh)
-        mc = (
-            p.eps
-            - dl
-            - err
-            - orad
-            - self.out_round[sel]
-            - M.arithmetic(p.eps, dl, err, orad, self.h_mags[0][sel], self.h_mags[1][sel])
-        )
-        mc = np.where(self.finite_c[sel], mc, np.nan)
         zrad = M.leaf_successor_z_radius(p, rho, rhoh)
-        md = zy - zrad - dl - p.Lz * np.maximum(self.y_round[sel], self.yh_round[sel]) - M.arithmetic(zy, zrad, dl)
-        md = np.where(self.finite_d[sel], md, np.nan)
-        return mb, mc, md, zy, room, err
+        return {
+            "b_domain": M.domain_terms(room, rho, dl, self.y_round[sel], self.y_mag[sel], self.X_mag),
+            "c_output": M.output_terms(p.eps, dl, err, orad, self.out_round[sel], *(h[sel] for h in self.h_mags)),
+            "d_relation": M.relation_terms(zy, zrad, dl, self.y_round[sel], self.yh_round[sel], p.Lz),
+        }
+
+    def margins(self, rx, rxh, ru, kappa, rows=None):
+        """(mb, mc, md, z(y, yh), room, output error) on ``rows`` (all when None)."""
+        sel = slice(None) if rows is None else rows
+        t = self.terms(rx, rxh, ru, kappa, rows)
+        mb = np.where(self.finite_b[sel], M.total(t["b_domain"]), np.nan)
+        mc = np.where(self.finite_c[sel], M.total(t["c_output"]), np.nan)
+        md = np.where(self.finite_d[sel], M.total(t["d_relation"]), np.nan)
+        return mb, mc, md, self.zy[sel], self.room[sel], self.err[sel]
 
 
 SKIP = 4  # splits at most done at once without checking the halves in between
@@ -576,7 +583,7 @@ def _halvings(p, rx, rxh, ru, kappa, margins) -> np.ndarray:
     return 1 + np.clip(np.ceil(need * SPLITS_PER_HALVING) - 1, 0, SKIP - 1).astype(np.int64)
 
 
-def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Refinement) -> None:
+def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Refinement, explain) -> None:
     """Counts, minimum margins and worst rows of the final leaves ``fi``."""
     ns = ref.n + ref.nh
 
@@ -593,9 +600,9 @@ def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Re
     for name in margins:
         margin = margins[name][fi]
 
-        def row(i, k, status, margin=margin):
+        def row(i, k, status, margin=margin, name=name):
             j = fi[i]
-            return {
+            out = {
                 "key": (k, tuple(int(v) for v in np.r_[lvl[j], li[j]]), int(depth[j])),
                 "x": x[j].tolist(),
                 "x_hat": xh[j].tolist(),
@@ -607,6 +614,9 @@ def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Re
                 "margin": float(margin[i]),
                 "status": status,
             }
+            if status != "pass":
+                out["terms"] = explain(name, int(j), out["margin"])
+            return out
 
         st.tally(name).record(margin, failed[name][fi], viol[name][fi], worst_first, row)
 

@@ -114,10 +114,12 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
     import onnx
     import onnxruntime
 
+    from certifier.advice import advice
     from formats import __version__
 
     m = loaded.manifest
     verdict = "PASS" if outcome.passed else "FAIL"
+    checks = _clean([c.to_json() for c in outcome.checks])
     return _clean(
         {
             "format": REPORT_FORMAT,
@@ -165,10 +167,11 @@ def build_report(loaded: Loaded, outcome: Outcome, meta_extra: dict) -> dict:
             },
             "cost": {k: v for k, v in outcome.cost.items() if k != "estimated_seconds"},
             "covers": outcome.covers,
-            "checks": [c.to_json() for c in outcome.checks],
+            "checks": checks,
             "paper_conditions": paper_conditions(loaded, outcome),
             "verdict": verdict,
             "warnings": vacuity_warnings(outcome) if outcome.passed else [],
+            "advice": [] if outcome.passed else advice(loaded, outcome, checks),
             "claim": claim_text(m) if outcome.passed else None,
             "claim_not_proven": None if outcome.passed else claim_text(m),
         }
@@ -190,7 +193,8 @@ def write_junit(path: str | Path, report: dict) -> None:
         case = ET.SubElement(suite, "testcase", classname="nsr.certificate", name=f"{c['name']} {c['title']}")
         if c["status"] == "fail":
             fail = ET.SubElement(case, "failure", message=printable("; ".join(c["reasons"])[:2000]))
-            fail.text = printable("\n".join(c["reasons"]))
+            hints = [f"advice: {a['text']}" for a in report.get("advice", []) if a["check"] == c["name"]]
+            fail.text = printable("\n".join(c["reasons"] + hints))
         elif c["status"] == "not run":
             ET.SubElement(case, "skipped", message="not run: an earlier check failed")
     if report.get("warnings"):
@@ -271,6 +275,9 @@ def summary_lines(report: dict) -> list[str]:
                     for row in groups.get(group, [])[:2]:
                         where = {k: row[k] for k in ("x", "x_hat", "u_hat", "centre", "best_witness") if k in row}
                         lines.append(f"       worst {sub} ({group}): margin {num(row['margin'], '.4g')} at {where}")
+            for a in report.get("advice", []):
+                if a["check"] == c["name"]:
+                    lines.append(f"     advice: {a['text']}")
     pc = report["paper_conditions"]
 
     def fmt(key):
