@@ -31,22 +31,37 @@ from formats.versions import SPEC_VERSION  # noqa: E402
 
 
 class Progress:
-    """A rich progress bar on a terminal, a plain line every ~10% otherwise."""
+    """A rich progress bar on a terminal, a plain line every ~10% (or every ``EVERY`` seconds) otherwise,
+    with the time left at the rate measured since the first block of this run (``engine.Rate``)."""
 
-    def __init__(self, console: Console, enabled: bool) -> None:
-        self.console, self.enabled = console, enabled
+    EVERY = 30.0
+
+    def __init__(self, console: Console, enabled: bool, clock=time.perf_counter) -> None:
+        self.console, self.enabled, self.clock = console, enabled, clock
         self.bar = None
         self.cells = 0
-        self.t0 = time.perf_counter()
+        self.t0 = clock()
         self.last = -1
+        self.last_print = -float("inf")
+        self.rate = None
+
+    @staticmethod
+    def left(seconds: float | None) -> str:
+        return "" if seconds is None else f"about {seconds:,.0f} s left"
 
     def __call__(self, done: int, total: int, cells: int) -> None:
         if not self.enabled:
             return
+        from certifier.engine import Rate
+
+        if self.rate is None:
+            self.rate = Rate(done, self.clock)
         self.cells += cells
-        rate = self.cells / max(time.perf_counter() - self.t0, 1e-9)
+        now = self.clock()
+        rate = self.cells / max(now - self.t0, 1e-9)
+        left = self.left(self.rate.remaining(done, total))
         if self.console.is_terminal:
-            from rich.progress import BarColumn, TextColumn, TimeRemainingColumn
+            from rich.progress import BarColumn, TextColumn
             from rich.progress import Progress as RP
 
             if self.bar is None:
@@ -55,20 +70,23 @@ class Progress:
                     BarColumn(),
                     TextColumn("{task.completed}/{task.total} blocks"),
                     TextColumn("{task.fields[rate]}"),
-                    TimeRemainingColumn(),
+                    TextColumn("{task.fields[left]}"),
                     console=self.console,
                     transient=True,
                 )
                 self.bar.start()
-                self.task = self.bar.add_task("C3", total=total, rate="")
-            self.bar.update(self.task, completed=done, rate=f"{rate:,.0f} cells/s")
+                self.task = self.bar.add_task("C3", total=total, rate="", left="")
+            self.bar.update(self.task, completed=done, rate=f"{rate:,.0f} cells/s", left=left)
             if done >= total:
                 self.bar.stop()
         else:
-            tenth = int(10 * done / total)
-            if tenth != self.last:
-                self.last = tenth
-                self.console.print(f"C3 step: {done}/{total} blocks, {self.cells:,} cells, {rate:,.0f} cells/s")
+            tenth = int(10 * done / total) if total else 10
+            if tenth != self.last or now - self.last_print >= self.EVERY:
+                self.last, self.last_print = tenth, now
+                tail = f", {left}" if left and done < total else ""
+                self.console.print(
+                    f"C3 step: {done}/{total} blocks, {self.cells:,} cells, {rate:,.0f} cells/s{tail}", markup=False
+                )
 
 
 def unwritable(path: str) -> str:

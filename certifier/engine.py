@@ -174,6 +174,39 @@ def estimate(p: Problem, cost: dict, blocks: list, opts: Options, first_seconds:
     return workers, first_seconds * (len(blocks) - 1) / workers + c2_est, c2_est
 
 
+class Rate:
+    """The remaining time from the rate measured on the blocks finished in this run: the estimate before
+    the run times one block (often 2-5x low on a busy machine), this one follows the run."""
+
+    CORRECT_SHARE = 0.05  # correct the estimate once this share of the blocks (and CORRECT_SECONDS) is done
+    CORRECT_SECONDS = 2.0
+
+    def __init__(self, done: int, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.clock, self.t0, self.done0 = clock, clock(), done
+        self.corrected = False
+
+    def remaining(self, done: int, total: int) -> float | None:
+        """Seconds left for ``total - done`` blocks at the measured rate (None: nothing measured yet)."""
+        n = done - self.done0
+        if n <= 0:
+            return None
+        return (self.clock() - self.t0) / n * max(total - done, 0)
+
+    def correction(self, done: int, total: int, estimated: float | None) -> str | None:
+        """Once, after the first blocks: the estimate corrected from the measured rate, as a line."""
+        if self.corrected or done >= total:
+            return None
+        n, elapsed = done - self.done0, self.clock() - self.t0
+        if n < max(1, math.ceil(self.CORRECT_SHARE * (total - self.done0))) or elapsed < self.CORRECT_SECONDS:
+            return None
+        self.corrected = True
+        before = "" if estimated is None else f" (the estimate before the run: {estimated:.0f} s in all)"
+        return (
+            f"estimated time corrected from the measured rate ({n:,} blocks in {elapsed:.1f} s): "
+            f"about {self.remaining(done, total):.0f} s left for C3{before}"
+        )
+
+
 def checkpoint_for(loaded: Loaded, opts: Options, blocks: int) -> Checkpoint | None:
     if not opts.checkpoint:
         return None
@@ -200,6 +233,8 @@ def grid_step(
     ckpt: Checkpoint | None,
     progress: Callable[[int, int, int], None] | None,
     backend: dict,
+    say: Callable[[str], None] = lambda s: None,
+    estimated: float | None = None,
 ) -> StepResult:
     """C3 over every block not in ``done``; each finished block is recorded in the checkpoint;
     ``backend`` receives where the blocks ran (for the report's meta)."""
@@ -213,6 +248,7 @@ def grid_step(
         backend.update(backend="local" if workers > 1 else "in-process", workers=workers)
     backend["code_fingerprint"] = payload.fingerprint
     results = dict(done)
+    rate = Rate(len(results))
     if progress:
         progress(len(results), len(blocks), sum(r.cells for r in results.values()))
     try:
@@ -221,6 +257,9 @@ def grid_step(
                 results[i] = res
                 if ckpt:
                     ckpt.record(i, res)
+                line = rate.correction(len(results), len(blocks), estimated)
+                if line:
+                    say(line)
                 if progress:
                     progress(len(results), len(blocks), res.cells)
     except (KeyboardInterrupt, Terminated) as exc:
@@ -349,7 +388,7 @@ def run(
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
             return out.stopped(t0)
-        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend)
+        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend, say, est)
     finally:
         if ckpt:
             ckpt.close()

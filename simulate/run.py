@@ -41,6 +41,7 @@ class Runs:
     yh: np.ndarray | None = None  # (keep, steps+1, l) source outputs
     err: np.ndarray | None = None  # (keep, steps+1) output error (NaN after the source left)
     max_err_per_step: np.ndarray | None = None  # (steps+1,) over all runs still in Xh
+    target_exits: np.ndarray | None = None  # per run: first step at which the target was outside X, or -1
     k_seconds_per_step: float = 0.0
     k_rows: int = 0
 
@@ -58,6 +59,7 @@ class Runs:
             "violations": self.violation_count,
             "violation_examples": self.violations[:20],
             "source_left": int(exited.sum()),
+            "target_left": None if self.target_exits is None else int((self.target_exits >= 0).sum()),
             "first_exit_step": {
                 "min": int(self.exits[exited].min()) if exited.any() else None,
                 "median": float(np.median(self.exits[exited])) if exited.any() else None,
@@ -134,6 +136,7 @@ def simulate(
     E = np.full((keep, steps + 1), np.nan)
     max_err = np.full(steps + 1, np.nan)
     exits = np.full(runs, -1, dtype=np.int64)
+    target_exits = np.full(runs, -1, dtype=np.int64)
     alive = np.ones(runs, dtype=bool)
     violations: list[dict] = []
     worst = (-1.0, -1, -1)
@@ -163,6 +166,9 @@ def simulate(
                     "x_hat0": xh0[ids[j]].tolist(),
                 }
             )
+        out_x = ~np.all((xs >= target.states.low) & (xs <= target.states.high), axis=1)
+        first = out_x & (target_exits[ids] < 0)
+        target_exits[ids[first]] = t
         k_ = ids < keep
         Y[ids[k_], t] = target.output(xs[k_], np)
         YH[ids[k_], t] = source.output(xhs[k_], np)
@@ -220,4 +226,5 @@ def simulate(
         max_err,
         k_seconds_per_step=k_time_steps / max(steps, 1),
         k_rows=runs,
+        target_exits=target_exits,
     )
