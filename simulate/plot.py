@@ -50,7 +50,8 @@ def trajectory_figure(res, epsilon: float, names: tuple[str, ...]):
         ax.set_ylabel(names[0] if names else "y")
     left = int((exits[: res.y.shape[0]] >= 0).sum())  # among the runs drawn
     ax.set_title(
-        f"outputs, {res.y.shape[0]} runs, inputs: {res.mode}" + (f"; the target left X in {left} of them" if left else "")
+        f"outputs, {res.y.shape[0]} runs, inputs: {res.mode}"
+        + (f"; the target left X in {left} of them" if left else "")
     )
     ax.legend()
     ex.axhline(epsilon, color="red", ls="--", lw=1.0, label=f"epsilon = {epsilon:g}")
