@@ -401,7 +401,7 @@ def initial_breakdown(p: Problem, c: np.ndarray, w: np.ndarray) -> dict:
     err = np.max(np.abs(hw - hc), axis=1)
     tz = M.initial_z_terms(z, zr, dl)
     th = M.initial_output_terms(p.eps, dl, err, hr, M.case_rounding(hw, w) + M.case_rounding(hc, c))
-    mz, mh = M.total(tz), M.total(th)
+    mz, mh = np.atleast_1d(M.total(tz)), np.atleast_1d(M.total(th))
     if p.refine is not None:
         mz = _initial_z_bounds(p, w, c, z[:, None], mz[:, None])[:, 0]
     part, terms, margin = ("z", tz, float(mz[0])) if mz[0] <= mh[0] else ("output", th, float(mh[0]))

@@ -22,6 +22,7 @@ from certifier.load import load
 from certifier.report import build_report, summary_lines, write_junit
 
 COARSE = {"state_step": 0.1, "input_step": 0.1, "initial_step": 0.1}
+SLAB = [[c, 0.0] for c in np.linspace(-0.49, 0.49, 50).tolist()]  # witnesses on the slab z = 0.005 - |q|
 
 
 def report_of(tmp_path, refine: bool = True, **build):
@@ -273,16 +274,21 @@ def test_trajectory_figure_marks_the_target_leaving_x_and_keeps_both_lines_visib
     assert not [ln for ln in fig2.axes[0].get_lines() if (ln.get_gid() or "").startswith("target-exit")]
 
 
-def test_simulate_records_where_the_target_leaves_x(tmp_path):
-    """A target box X narrower than where the target goes: the runs record the first step outside it."""
+def narrow_target():
+    """The linear target with X = [-0.3, 0.3]^2 and X0 = [-0.1, 0.1]^2: the target soon leaves X."""
     import cases
     from cases.system import Box
     from formats.certificate import system_spec
-    from simulate.run import simulate
 
     t = system_spec(cases.load("linear").target)
-    narrow = dataclasses.replace(t, states=Box([-0.3, -0.3], [0.3, 0.3]), initial=Box([-0.1, -0.1], [0.1, 0.1]))
-    loaded = load(*build_linear(tmp_path, grid=COARSE, target=narrow))
+    return dataclasses.replace(t, states=Box([-0.3, -0.3], [0.3, 0.3]), initial=Box([-0.1, -0.1], [0.1, 0.1]))
+
+
+def test_simulate_records_where_the_target_leaves_x(tmp_path):
+    """A target box X narrower than where the target goes: the runs record the first step outside it."""
+    from simulate.run import simulate
+
+    loaded = load(*build_linear(tmp_path, grid=COARSE, target=narrow_target()))
     res = simulate(loaded, runs=40, steps=40, mode="random", seed=1, keep=40)
     assert res.target_exits is not None and (res.target_exits >= 0).any()
     for i in np.nonzero(res.target_exits >= 0)[0]:
@@ -290,3 +296,39 @@ def test_simulate_records_where_the_target_leaves_x(tmp_path):
         assert s > 0 and np.isfinite(res.y[i, s]).all()  # started inside X0, left later, traced there
     assert (res.target_exits < 0).any()  # not every run: the mark is per run
     assert res.summary(0.1)["target_left"] == int((res.target_exits >= 0).sum())
+
+
+# ----------------------------------------------------------------------------- the term builders are the checks'
+
+
+def _failures(tmp_path, refine=False, **build) -> dict:
+    loaded = load(*build_linear(tmp_path, **build))
+    out = run(loaded, Options(workers=1, fail_fast=False, refine=refine))
+    c2, c3 = (next(c for c in out.checks if c.name == n) for n in ("C2", "C3"))
+    return {"C2": c2.counts.get("failed", 0), **{k: v for k, v in c3.counts.items() if k.endswith("_failed")}}
+
+
+@pytest.mark.parametrize(
+    "builder, key, build",
+    [
+        ("domain_terms", "b_domain_failed", "narrow"),
+        ("output_terms", "c_output_failed", dict(grid=COARSE)),
+        ("relation_terms", "d_relation_failed", dict(grid=COARSE)),
+        ("total", "c_output_failed", dict(grid=COARSE)),
+        ("initial_output_terms", "C2", dict(grid={**COARSE, "initial_step": 0.2})),
+        ("initial_z_terms", "C2", dict(slab=0.0, witness_points=SLAB, grid=COARSE)),
+    ],
+)
+def test_the_checks_compute_their_margins_from_the_term_builders(tmp_path, monkeypatch, builder, key, build):
+    """Cutting a term builder (or ``total``) down to its first term, the centre's value, makes a planted
+    failure pass: the margins the checks decide on are the ones the breakdown reports."""
+    if build == "narrow":
+        build = dict(grid=COARSE, target=narrow_target())
+    before = _failures(tmp_path / "a", **build)
+    assert before[key] > 0
+    orig = getattr(M, builder)
+    if builder == "total":
+        monkeypatch.setattr(M, "total", lambda terms: next(iter(terms.values())))
+    else:
+        monkeypatch.setattr(M, builder, lambda *a: dict(list(orig(*a).items())[:1]))
+    assert _failures(tmp_path / "b", **build)[key] < before[key]

@@ -275,6 +275,22 @@ def test_every_margin_term_has_a_mutation_test():
     # replaces it to show the interval range alone decides there (no planted certificate found that
     # only its Lipschitz form catches: the interval range is never looser on these linear networks).
     covered |= {"case_rounding", "arithmetic", "leaf_kappa_lipschitz"}
+    # The margins' term builders and their sum: tests/test_messages.py cuts each to its centre term and
+    # sees a planted failure pass. The summands of rho, rho_hat and kappa are covered through the sums
+    # above (step_radii, leaf_successor_radii, leaf_kappa_lipschitz); radius_breakdown and breakdown only
+    # describe a worst row in the report (no check calls them).
+    covered |= {
+        "total",
+        "domain_terms",
+        "output_terms",
+        "relation_terms",
+        "initial_z_terms",
+        "initial_output_terms",
+        "successor_radius_parts",
+        "kappa_lipschitz_parts",
+        "radius_breakdown",
+        "breakdown",
+    }
     terms = {
         n for n, f in inspect.getmembers(M, inspect.isfunction) if f.__module__ == M.__name__ and not n.startswith("_")
     }
