@@ -1,7 +1,9 @@
 """``nsr-train [CASE] --out DIR``: train V and K for a pair and write a certificate for nsr-certify.
 
-Exit codes: 0 trained and exported (whatever the in-process checks said: verdicts are nsr-certify's),
-2 usage (a bad flag), 3 bad input (an unknown case, a config file that cannot be read), 4 internal.
+Exit codes: 0 exported and the in-process check (C2 and C3 as nsr-certify runs them) passed; 1 exported,
+not certified in-process (the best attempt is written: nsr-certify may still be run on it); 2 usage (a bad
+flag); 3 bad input (an unknown case or setting, a config file that cannot be read); 4 internal; 130 on
+SIGINT after writing the best attempt and a checkpoint. Verdicts are nsr-certify's alone.
 """
 
 from __future__ import annotations
@@ -33,7 +35,10 @@ def _default(key: str, text: str) -> str:
 
 @click.command(
     context_settings={"help_option_names": ["-h", "--help"]},
-    epilog=exit_codes_help("trained and exported (verdicts are nsr-certify's)", "not used"),
+    epilog=exit_codes_help(
+        "exported, the in-process check passed (the verdict is nsr-certify's)",
+        "exported, not certified in-process (the best attempt)",
+    ),
 )
 @click.argument("case", required=False)
 @click.option(
@@ -72,7 +77,24 @@ def _default(key: str, text: str) -> str:
     default=None,
     help=_default("min_input_step", "Adaptive cells: split input cells down to this (none: no splitting)."),
 )
-@click.option("--max-minutes", type=float, default=None, help=_default("max_minutes", "Training budget in minutes."))
+@click.option(
+    "--source-box",
+    default=None,
+    metavar="H|LO:HI,...",
+    help="Certify a smaller source box: H for [-H, H] in every dimension, or LO:HI per dimension. Default: the case's or --config's, else the case's own box.",
+)
+@click.option(
+    "--init",
+    type=click.Choice(["auto", "linear", "random"]),
+    default=None,
+    help=_default("init", "Start from the linearised pair's Girard-Pappas interface (linear) or random weights."),
+)
+@click.option(
+    "--max-minutes",
+    type=float,
+    default=None,
+    help=_default("max_minutes", "Budget of the whole run in minutes, in-process checks and export included."),
+)
 @click.option("--max-rounds", type=int, default=None, help=_default("max_rounds", "Certification rounds at most."))
 @click.option(
     "--device",
@@ -104,6 +126,8 @@ def main(
     initial_step,
     min_state_step,
     min_input_step,
+    source_box,
+    init,
     max_minutes,
     max_rounds,
     device,
@@ -126,6 +150,8 @@ def main(
         initial_step=initial_step,
         min_state_step=min_state_step,
         min_input_step=min_input_step,
+        source_box=source_box,
+        init=init,
         max_minutes=max_minutes,
         max_rounds=max_rounds,
         device=device,
@@ -136,6 +162,7 @@ def main(
         from formats.errors import ExitCode, FormatError
         from trainer.config import load_config
 
+        t0 = time.perf_counter()  # the budget counts from here
         cfg = load_config(case, config_file, preset, overrides)
         try:
             pair = cases.load(cfg.case, cfg.constants)
@@ -149,14 +176,14 @@ def main(
             )
             return ExitCode.USAGE
         torch.set_num_threads(threads)
-        return _run(console, cfg, pair, Path(out_dir), resume, quiet)
+        return _run(console, cfg, pair, Path(out_dir), resume, quiet, t0)
 
     from trainer.config import SettingError
 
     sys.exit(guarded("nsr-train", console, debug, body, usage_errors=(SettingError,)))
 
 
-def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> int:
+def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool, t0: float) -> int:
     from formats.errors import ExitCode
     from trainer.export import export
     from trainer.train import train
@@ -170,11 +197,15 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
     from trainer.train import resolve_device
 
     device = resolve_device(cfg.device)
+    from trainer.config import describe
+
     say(
         f"training {pair.name} ({pair.constants}): epsilon {cfg.epsilon:g}, steps {cfg.state_step:g}/{cfg.input_step:g}, "
-        f"seed {cfg.seed}, budget {cfg.max_minutes:g} min / {cfg.max_rounds} rounds, {device}"
+        f"seed {cfg.seed}, budget {cfg.max_minutes:g} min / {cfg.max_rounds} rounds, {device}; settings (from):"
     )
-    t0 = time.perf_counter()
+    for line in describe(cfg):
+        say(line)
+    deadline = t0 + cfg.max_minutes * 60
 
     def on_round(rr, last):
         left = max(0.0, cfg.max_minutes - (time.perf_counter() - t0) / 60)
@@ -207,7 +238,9 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
             )
 
     try:
-        tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say)
+        tr = train(
+            cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say, deadline=deadline
+        )
     finally:
         if bar is not None:
             bar.stop()
@@ -221,7 +254,9 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool) -> i
     )
     say(f"trained in {minutes:.1f} min; {state}. Wrote {model_path} and {manifest_path}")
     say(f"verdicts come from the certifier: nsr-certify {model_path} {manifest_path}")
-    return ExitCode.OK
+    if tr.interrupted:
+        raise KeyboardInterrupt("the best attempt and a checkpoint are written")
+    return ExitCode.OK if best is not None and best.passed else ExitCode.NEGATIVE
 
 
 if __name__ == "__main__":

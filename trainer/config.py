@@ -1,4 +1,9 @@
-"""Training settings: per-case defaults, overridable by a TOML file and by flags."""
+"""Training settings: built-in values, then the case's ``Pair.defaults``, the preset, a TOML file and flags.
+
+Every setting remembers where its value came from (``TrainConfig.sources``: built-in, case, trainer,
+preset, file or flag), and nsr-train prints it at start-up. A key the trainer does not know, in the
+case's defaults or in the file, is refused with one line naming where it was found.
+"""
 
 from __future__ import annotations
 
@@ -29,16 +34,23 @@ class TrainConfig:
     initial_step: float = 0.01
     min_state_step: float | None = None  # adaptive cells: the certifier may split root cells down to these
     min_input_step: float | None = None
+    # The source box to certify, [[low, high], ...] per source state (None: the case's own Xh). The
+    # source's initial set is cut to it; the claim (the manifest's boxes) names the box certified.
+    source_box: list[list[float]] | None = None
     eta: float = 0.05  # the paper's robustness parameter: logit margins are scaled from it
     gamma: float = 0.02  # the paper's output margin (n_cond2 / n_cond3 threshold: eps - gamma)
     z_hidden: list[int] = field(default_factory=lambda: [16, 16])
     k_hidden: list[int] = field(default_factory=lambda: [32, 32])
     skip: bool = True
+    # The starting point: "random", or "linear" (the Girard-Pappas interface of the pair linearised at
+    # the box centre, z the polytope of the error coordinates; trainer/guess.py); "auto": linear where
+    # the linearisation can be solved, random otherwise.
+    init: str = "auto"
     period: int = 200  # Algorithm 1's N: iterations per network before switching
     lr: float = 2e-3
     batch: int = 4096
     seed: int = 0
-    max_minutes: float = 9.0
+    max_minutes: float = 9.0  # the whole run: training, in-process checks and the export
     max_rounds: int = 40
     round_every: int = 400  # iterations between certification rounds
     counterexamples: int = 20000  # kept at most
@@ -46,26 +58,26 @@ class TrainConfig:
     device: str = "auto"  # auto: CUDA when present, never required
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
+    @property
+    def sources(self) -> dict[str, str]:
+        """Where each setting came from (set by ``load_config``; built-in when not)."""
+        return getattr(self, "_sources", {})
+
+
+SOURCES = ("built-in", "case", "trainer", "preset", "file", "flag")
 
 PRESETS = {
     "default": {},
     "paper": {"z_hidden": [20] * 5, "k_hidden": [200] * 5, "period": 500, "skip": False},
 }
 
+# The trainer's own settings for some built-in cases, applied over the case's defaults (and printed as
+# "trainer"): the paper's cases' published grids need 10^13+ cells, so the trainer attempts coarser ones
+# a 2-core machine can run (docs/reproduction.md); their outcome is reported as it is.
 CASE_DEFAULTS: dict[str, dict] = {
-    "demo": {},
-    "linear": {
-        "epsilon": 0.1,
-        "state_step": 0.02,
-        "input_step": 0.02,
-        "initial_step": 0.02,
-        "z_hidden": [8],
-        "k_hidden": [8],
-    },
-    # The paper's cases at settings a 2-core machine can attempt (see docs/reproduction.md): the
-    # published grids need 10^13+ cells. Their outcome is reported as it is.
+    "linear": {"z_hidden": [8], "k_hidden": [8]},
     "vehicle": {"epsilon": 0.02, "state_step": 0.25, "input_step": 0.25, "initial_step": 0.25, "max_minutes": 5.0},
     "double-pendulum": {
         "epsilon": 0.05,
@@ -74,42 +86,138 @@ CASE_DEFAULTS: dict[str, dict] = {
         "initial_step": 0.05,
         "max_minutes": 5.0,
     },
+    # The whole Xh = [-0.5, 0.5]^2 is out of reach on 2 cores (README "Figures"); the certified box.
+    "pendulum": {"source_box": [[-0.25, 0.25], [-0.25, 0.25]], "max_minutes": 20.0},
 }
 
+_NUMBERS = {
+    f.name for f in dataclasses.fields(TrainConfig) if f.type in ("float", "int", "float | None", "int | None")
+}
+_INT_LISTS = {"z_hidden", "k_hidden"}
 
-def load_config(case: str | None, config_file: str | None, preset: str, overrides: dict) -> TrainConfig:
-    """Case defaults, then the preset, then the TOML file, then the flags that were given."""
-    base = TrainConfig()
-    values: dict = {}
-    name = case or "demo"
-    values.update(CASE_DEFAULTS.get(name, {}))
-    values.update(PRESETS[preset])
-    if config_file:
-        path = Path(config_file)
+
+def _check(where: str, key: str, val, prefix: str = ""):
+    """One value from a case's defaults or a file: a known key of the right type (FormatError if not,
+    naming the field as ``prefix`` + key)."""
+    if key not in {f.name for f in dataclasses.fields(TrainConfig)}:
+        raise FormatError(where, prefix + key, "is not a training setting")
+    if key in _NUMBERS and val is not None and (isinstance(val, bool) or not isinstance(val, (int, float))):
+        raise FormatError(where, key, f"must be a number, got {val!r}")
+    if key in _INT_LISTS and not (
+        isinstance(val, list) and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in val)
+    ):
+        raise FormatError(where, key, f"must be a list of positive integers, got {val!r}")
+    if key == "source_box" and val is not None:
+        val = parse_box(val, where)
+    return val
+
+
+def parse_box(val, where: str = "flags") -> list[list[float]]:
+    """A box as [[low, high], ...]; from a string "LO:HI,LO:HI" or one number H ([-H, H] in every dimension
+    is written as the list of its one pair, widened to the source's dimension when the case is known)."""
+    if isinstance(val, str):
         try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise FormatError(path.name, None, f"cannot be read ({exc.strerror})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise FormatError(path.name, None, f"is not valid TOML ({exc})") from None
-        known = {f.name: f for f in dataclasses.fields(TrainConfig)}
-        for key, val in data.items():
-            if key not in known:
-                raise FormatError(path.name, key, "is not a training setting")
-            default = getattr(base, key)
-            if isinstance(default, (int, float)) and not isinstance(default, bool):
-                if isinstance(val, bool) or not isinstance(val, (int, float)):
-                    raise FormatError(path.name, key, f"must be a number, got {val!r}")
+            if ":" not in val:
+                h = float(val)
+                val = [[-h, h]]
+            else:
+                val = [[float(a) for a in part.split(":")] for part in val.split(",")]
+        except ValueError:
+            raise FormatError(where, "source_box", f"must be H or LO:HI,LO:HI,..., got {val!r}") from None
+    if isinstance(val, (int, float)) and not isinstance(val, bool):
+        val = [[-float(val), float(val)]]
+    ok = isinstance(val, list) and len(val) > 0
+    ok = ok and all(
+        isinstance(p, (list, tuple))
+        and len(p) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in p)
+        and p[0] <= p[1]
+        for p in val
+    )
+    if not ok:
+        raise FormatError(where, "source_box", f"must be a list of [low, high] pairs with low <= high, got {val!r}")
+    return [[float(p[0]), float(p[1])] for p in val]
+
+
+def read_file(config_file: str) -> dict:
+    path = Path(config_file)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise FormatError(path.name, None, f"cannot be read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise FormatError(path.name, None, f"is not valid TOML ({exc})") from None
+    return {key: _check(path.name, key, val) for key, val in data.items()}
+
+
+def load_config(
+    case: str | None, config_file: str | None, preset: str, overrides: dict, pair=None
+) -> TrainConfig:
+    """Built-in values, then the case's ``Pair.defaults``, the trainer's table for the case, the preset,
+    the TOML file and the flags that were given (``overrides``, None: not given). ``pair`` is the loaded
+    case (loaded here from the case name and constants when not given)."""
+    file_values = read_file(config_file) if config_file else {}
+    name = case or file_values.get("case") or "demo"
+    constants = overrides.get("constants") or file_values.get("constants")
+    if pair is None:
+        import cases
+
+        try:
+            pair = cases.load(name, constants)
+        except cases.CaseError as exc:  # the CASE argument names nothing usable: bad input, as in every command
+            raise FormatError("case", None, str(exc)) from None
+    where = Path(pair.source_file).name if pair.source_file else pair.name
+    layers = [
+        ("case", {k: _check(where, k, v, "defaults.") for k, v in pair.defaults.items()}),
+        ("trainer", CASE_DEFAULTS.get(pair.name, CASE_DEFAULTS.get(name, {}))),
+        ("preset", PRESETS[preset]),
+        ("file", file_values),
+        ("flag", {k: v for k, v in overrides.items() if v is not None}),
+    ]
+    values: dict = {}
+    sources = {f.name: "built-in" for f in dataclasses.fields(TrainConfig)}
+    for label, layer in layers:
+        for key, val in layer.items():
+            if label == "flag" and key == "source_box":
+                val = parse_box(val, "--source-box")
             values[key] = val
-        values.setdefault("case", data.get("case", name))
-    values.update({k: v for k, v in overrides.items() if v is not None})
-    values["case"] = case or values.get("case", "demo")
-    cfg = dataclasses.replace(base, **values)
+            sources[key] = label
+    values["case"] = name
+    sources["case"] = "flag" if case else ("file" if "case" in file_values else "built-in")
+    cfg = dataclasses.replace(TrainConfig(), **values)
+    if cfg.source_box is not None and len(cfg.source_box) == 1 and pair.source.n > 1:
+        cfg.source_box = cfg.source_box * pair.source.n
+    object.__setattr__(cfg, "_sources", sources)
+    origin = config_file or "flags"
     for key in ("min_state_step", "min_input_step"):
         val = getattr(cfg, key)
         if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0):
             raise SettingError(f"{key} must be a number > 0, got {val!r}")
     for key in ("epsilon", "state_step", "input_step", "initial_step", "lr", "max_minutes"):
         if not getattr(cfg, key) > 0:
-            raise FormatError(config_file or "flags", key, f"must be > 0, got {getattr(cfg, key)}")
+            raise FormatError(origin, key, f"must be > 0, got {getattr(cfg, key)}")
+    if cfg.init not in ("auto", "linear", "random"):
+        raise FormatError(origin, "init", f"must be auto, linear or random, got {cfg.init!r}")
     return cfg
+
+
+def describe(cfg: TrainConfig) -> list[str]:
+    """The start-up lines: each setting that shapes the certificate or the run, with where it came from."""
+    keys = (
+        "epsilon",
+        "state_step",
+        "input_step",
+        "initial_step",
+        "min_state_step",
+        "min_input_step",
+        "source_box",
+        "eta",
+        "gamma",
+        "init",
+        "z_hidden",
+        "k_hidden",
+        "seed",
+        "max_minutes",
+        "max_rounds",
+    )
+    return [f"  {k} = {getattr(cfg, k)!r} ({cfg.sources.get(k, 'built-in')})" for k in keys]

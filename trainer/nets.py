@@ -122,3 +122,75 @@ class Net(nn.Module):
             if self.has_clamp:
                 layers.append(Clamp(self.clamp_low.cpu().numpy().copy(), self.clamp_high.cpu().numpy().copy()))
             return Network(inputs=self.inputs, layers=tuple(layers))
+
+
+class PolytopeZ(nn.Module):
+    """z(v) = min_j (b_j - |g_j . v|): a polytope relation (faces G, offsets b, both trained), exported as
+    an exact ReLU chain: [G; -G], then a tree of pairwise minima, min(a, c) = relu(a) - relu(-a) -
+    relu(a - c) (the construction of cases/pendulum.py's reference networks, for any number of faces)."""
+
+    def __init__(self, faces: np.ndarray, bounds: np.ndarray, inputs: tuple[str, ...] = ()) -> None:
+        super().__init__()
+        self.G = nn.Parameter(torch.tensor(np.asarray(faces, dtype=np.float64)))
+        self.b = nn.Parameter(torch.tensor(np.asarray(bounds, dtype=np.float64)))
+        self.inputs = inputs
+        k = len(bounds)
+        # The tree: per level the unit matrix M (units x values) and the read-out N (values' x units).
+        self.tree: list[tuple[np.ndarray, np.ndarray]] = []
+        while k > 1:  # one face: z = b - h+ - h- is read out of layer 1 directly
+            pairs, M_rows, N_rows = k // 2, [], []
+            for p in range(pairs):
+                a, c = np.zeros(k), np.zeros(k)
+                a[2 * p], c[2 * p + 1] = 1.0, 1.0
+                M_rows += [a, -a, a - c]
+            if k % 2:
+                a = np.zeros(k)
+                a[k - 1] = 1.0
+                M_rows += [a, -a]
+            units = len(M_rows)
+            for p in range(pairs):
+                r = np.zeros(units)
+                r[3 * p : 3 * p + 3] = [1.0, -1.0, -1.0]
+                N_rows.append(r)
+            if k % 2:
+                r = np.zeros(units)
+                r[3 * pairs : 3 * pairs + 2] = [1.0, -1.0]
+                N_rows.append(r)
+            self.tree.append((np.array(M_rows), np.array(N_rows)))
+            k = len(N_rows)
+
+    def chain(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The exported chain's (W, b), built from the parameters (differentiable)."""
+        G, b = self.G, self.b
+        k = G.shape[0]
+        out = [(torch.cat([G, -G], 0), torch.zeros(2 * k, dtype=G.dtype, device=G.device))]
+        # values a = b - h+ - h-: affine in layer 1's units
+        A = torch.cat([-torch.eye(k, dtype=G.dtype, device=G.device)] * 2, 1)
+        c = b
+        for M, N in self.tree:
+            Mt = torch.tensor(M, dtype=G.dtype, device=G.device)
+            out.append((Mt @ A, Mt @ c))
+            A = torch.tensor(N, dtype=G.dtype, device=G.device)
+            c = torch.zeros(N.shape[0], dtype=G.dtype, device=G.device)
+        out.append((A, c.reshape(-1)))
+        return out
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        return (self.b - (v @ self.G.T).abs()).min(dim=1, keepdim=True).values
+
+    def lipschitz_bound(self) -> torch.Tensor:
+        mats = [W for W, _ in self.chain()]
+        P = mats[0].abs()
+        for W in mats[1:]:
+            P = W.abs() @ P
+        return P.sum(dim=1).max()
+
+    def export(self) -> Network:
+        with torch.no_grad():
+            mats = [(W.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for W, b in self.chain()]
+        layers = []
+        for i, (W, b) in enumerate(mats):
+            layers.append(Affine(W, b))
+            if i < len(mats) - 1:
+                layers.append(Relu())
+        return Network(inputs=self.inputs, layers=tuple(layers))

@@ -13,10 +13,17 @@
   in-process on the exported (float32-rounded) networks; failing (cell, input) pairs join the training
   data. Training stops at an in-process PASS or at the budget; the best attempt is kept. Verdicts come
   from nsr-certify alone: the manifest never claims one.
+* The budget bounds the whole run: training steps and rounds look at one deadline, a round that reaches
+  it stops between blocks (an incomplete round never counts as a pass), and rounds visit the blocks in a
+  random order so a cut round is a sample. Adaptive rounds use split weights measured on the round's
+  networks, and the export writes those of the best round, so nsr-certify builds the same tree.
+* Start: the Girard-Pappas guess of trainer/guess.py (``init``); a run that collapses (L_K near 0, or
+  the pass fraction stuck for three rounds) restarts from another guess.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
 import time
@@ -27,13 +34,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cases.system import Pair, closed_loop_step
+from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, c3_block, check_c2
+from certifier.refine import split_weights
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
-from trainer.nets import Net
+from trainer.guess import LinearGuess, linear_guess
+from trainer.nets import Net, PolytopeZ
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
@@ -51,10 +60,13 @@ class RoundResult:
     Lz: float
     LK: float
     failures: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 0)))
+    complete: bool = True  # every block of the round was checked (a round cut by the budget is not)
+    sub_failed: dict = field(default_factory=dict)  # C3 sub-check -> failing pairs
+    weights: tuple | None = None  # the split weights the round used (adaptive cells)
 
     @property
     def score(self) -> tuple:
-        return (not self.passed, not self.slack_ok, self.c2_failed, self.c3_failed)
+        return (not self.passed, not self.slack_ok, self.c2_failed, -self.fraction_passing)
 
     @property
     def fraction_passing(self) -> float:
@@ -94,28 +106,12 @@ class Trainer:
         self.cfg, self.pair = cfg, pair
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        t, s = pair.target, pair.source
+        t, s = pair.target, narrowed(pair.source, cfg.source_box)
         self.t, self.s = t, s
-        zlo, zhi = np.r_[t.states.low, s.states.low], np.r_[t.states.high, s.states.high]
-        klo, khi = np.r_[zlo, s.inputs.low], np.r_[zhi, s.inputs.high]
-        self.z = Net(t.n + s.n, 1, cfg.z_hidden, zlo, zhi, skip=cfg.skip, inputs=("x", "x_hat"))
-        with torch.no_grad():
-            self.z.layers[-1].bias.fill_(1.0)  # start with every cell in the relation
-        self.k = Net(
-            t.n + s.n + s.m,
-            t.m,
-            cfg.k_hidden,
-            klo,
-            khi,
-            skip=cfg.skip,
-            clamp=(t.inputs.low, t.inputs.high),
-            inputs=("x", "x_hat", "u_hat"),
-        )
         self.device = torch.device(resolve_device(cfg.device))
-        self.z.to(self.device)
-        self.k.to(self.device)
-        self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr)
-        self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr)
+        self.restarts = 0
+        self.guess: LinearGuess | None = None
+        self.init_networks()
         # The certifier's own covers; each round checks them with the current networks swapped in.
         z0, k0 = self.exported()
         self.problem = Problem.over(
@@ -154,7 +150,9 @@ class Trainer:
             raise SettingError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
         self.ugrid = self.problem.ugrid
         self.uc = self.problem.ucentres
-        all_blocks = self.tcover.blocks(cfg.chunk_size)
+        J = len(self.uc)
+        # Adaptive roots cost a tree each: small blocks, so that the budget can cut a round between them.
+        all_blocks = self.tcover.blocks(cfg.chunk_size if self.problem.refine is None else max(1, cfg.chunk_size // (8 * J)))
         per_block = max(1, self.tcover.candidates // max(len(all_blocks), 1)) * len(self.uc)
         limit = max(1, MAX_ROUND_PAIRS // per_block)
         self.round_blocks = (
@@ -175,6 +173,60 @@ class Trainer:
         self.iteration = 0
         self.history: list[RoundResult] = []
         self.best: tuple | None = None  # (score, z state, k state, round)
+
+    def init_networks(self) -> None:
+        """Networks and optimisers from the guess numbered ``self.restarts`` (see ``initial_guess``)."""
+        cfg, t, s = self.cfg, self.t, self.s
+        self.guess = initial_guess(cfg, t, s, self.restarts)
+        zlo, zhi = np.r_[t.states.low, s.states.low], np.r_[t.states.high, s.states.high]
+        klo, khi = np.r_[zlo, s.inputs.low], np.r_[zhi, s.inputs.high]
+        if self.guess is not None:
+            self.z = PolytopeZ(self.guess.faces, self.guess.bounds, inputs=("x", "x_hat"))
+        else:
+            self.z = Net(t.n + s.n, 1, cfg.z_hidden, zlo, zhi, skip=cfg.skip, inputs=("x", "x_hat"))
+            with torch.no_grad():
+                self.z.layers[-1].bias.fill_(1.0)  # start with every cell in the relation
+        self.k = Net(
+            t.n + s.n + s.m,
+            t.m,
+            cfg.k_hidden,
+            klo,
+            khi,
+            skip=cfg.skip,
+            clamp=(t.inputs.low, t.inputs.high),
+            inputs=("x", "x_hat", "u_hat"),
+        )
+        if self.guess is not None:  # K = the linear interface through the affine path, the MLP's output 0
+            with torch.no_grad():
+                self.k.skip.weight.copy_(torch.tensor(self.guess.gains))
+                self.k.skip.bias.copy_(torch.tensor(self.guess.bias))
+                self.k.layers[-1].weight.zero_()
+                self.k.layers[-1].bias.zero_()
+        self.z.to(self.device)
+        self.k.to(self.device)
+        self.opt_z = torch.optim.Adam(self.z.parameters(), lr=cfg.lr * (0.05 if self.guess is not None else 1.0))
+        self.opt_k = torch.optim.Adam(self.k.parameters(), lr=cfg.lr * (0.05 if self.guess is not None else 1.0))
+
+    def collapsed(self) -> str | None:
+        """Why the run looks collapsed (L_K near 0, a constant K, a pass fraction that does not move)."""
+        h = self.history[-(len(self.history) - self.restart_round) :] if len(self.history) > self.restart_round else []
+        if not h or h[-1].passed:
+            return None
+        if h[-1].LK < 1e-3:
+            return f"L_K = {h[-1].LK:.2g}: K is nearly constant"
+        if len(h) >= 3 and all(r.complete for r in h[-3:]):
+            f = [r.fraction_passing for r in h[-3:]]
+            if max(f) - min(f) < 1e-4 and h[-1].c3_failed > 0:
+                return f"the pass fraction has stayed at {100 * f[-1]:.3f}% for 3 rounds"
+        return None
+
+    def restart(self) -> None:
+        self.restarts += 1
+        self.restart_round = len(self.history)
+        torch.manual_seed(self.cfg.seed + 1000 * self.restarts)
+        self.init_networks()
+
+    restart_round = 0
 
     # ------------------------------------------------------------------------------ losses
 
@@ -229,9 +281,11 @@ class Trainer:
         l_1 = torch.relu(m_z + Lz * self.r0 + dl - zw).mean()
         return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, "Lz": Lz, "LK": LK}
 
-    def train_steps(self, count: int) -> dict[str, float]:
+    def train_steps(self, count: int, deadline: float = float("inf")) -> dict[str, float]:
         last = {}
         for _ in range(count):
+            if time.perf_counter() > deadline:
+                break
             phase_v = (self.iteration // self.cfg.period) % 2 == 1
             L = self.losses()
             if phase_v:
@@ -252,23 +306,54 @@ class Trainer:
     def exported(self) -> tuple[Network, Network]:
         return float32_network(self.z.export()), float32_network(self.k.export())
 
-    def certify_round(self, collect: int = 5000) -> RoundResult:
-        t0 = time.perf_counter()
+    def round_problem(self) -> tuple[Problem, tuple | None]:
+        """The certifier's problem with the current (float32) networks, and for adaptive cells the split
+        weights measured on them, as the export writes them (so nsr-certify builds the same tree)."""
         z, k = self.exported()
         zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
+        p = self.problem.with_networks(z, k, zb.used, kb.used)
+        weights = None
+        if p.refine is not None:
+            weights = tuple(split_weights(p))
+            p = dataclasses.replace(p, refine=dataclasses.replace(p.refine, weights=np.asarray(weights)))
+        return p, weights
+
+    def certify_round(
+        self, collect: int = 5000, deadline: float = float("inf"), progress: Callable[[str], None] | None = None
+    ) -> RoundResult:
+        """C2 and C3 as nsr-certify runs them (same bound levels), block by block until ``deadline``
+        (perf_counter seconds): a cut round is incomplete and never a pass."""
+        t0 = time.perf_counter()
         cfg, t, s = self.cfg, self.t, self.s
         slack = t.lipschitz.h * t.lipschitz.x * self.r + s.lipschitz.h * (
             s.lipschitz.x * self.r + s.lipschitz.u * self.rho_j
         )
-        p = self.problem.with_networks(z, k, zb.used, kb.used)
+        p, weights = self.round_problem()
+        zb_used, kb_used = p.Lz, p.LK
         self.k_rounding = p.k_error  # what the deployed float32 K may differ by: the losses aim past it
         c2 = check_c2(p, cfg.chunk_size)
-        failed, pairs, fails = 0, 0, []
-        for a, b in self.round_blocks:
+        failed, pairs, fails, done = 0, 0, [], 0
+        sub = {"b_domain": 0, "c_output": 0, "d_relation": 0}
+        last_say = time.perf_counter()
+        order = self.rng.permutation(len(self.round_blocks))
+        for bi in order:
+            if time.perf_counter() > deadline:
+                break
+            a, b = self.round_blocks[bi]
             res = c3_block(p, a, b, cfg.chunk_size, collect=collect)  # adaptive when the config asks
             failed += res.failed_pairs
             pairs += res.pairs - res.exempt
             fails.extend(res.failures)
+            for name in sub:
+                sub[name] += res.tally(name).failed
+            done += 1
+            if progress is not None and time.perf_counter() - last_say > 30:
+                last_say = time.perf_counter()
+                progress(
+                    f"  checking: {done:,} of {len(order):,} blocks, {failed:,} of {pairs:,} pairs fail so far, "
+                    f"{time.perf_counter() - t0:.0f} s"
+                )
+        complete = done == len(order)
         F = np.concatenate(fails) if fails else np.zeros((0, t.n + s.n + s.m))
         if len(F) > collect:
             F = F[self.rng.choice(len(F), collect, replace=False)]
@@ -276,32 +361,30 @@ class Trainer:
         rr = RoundResult(
             self.iteration,
             time.perf_counter() - t0,
-            c2f == 0 and failed == 0 and slack < cfg.epsilon,
+            complete and self.round_complete and c2f == 0 and failed == 0 and slack < cfg.epsilon,
             c2f,
             failed,
             pairs,
             slack < cfg.epsilon,
-            zb.used,
-            kb.used,
+            zb_used,
+            kb_used,
             F,
+            complete,
+            sub,
+            weights,
         )
         self.history.append(rr)
         if len(F):
             self.ce = np.concatenate([self.ce, F])[-cfg.counterexamples :]
         if self.best is None or rr.score < self.best[0]:
-            self.best = (
-                rr.score,
-                {k: v.clone() for k, v in self.z.state_dict().items()},
-                {k: v.clone() for k, v in self.k.state_dict().items()},
-                len(self.history) - 1,
-            )
+            self.best = (rr.score, copy.deepcopy(self.z), copy.deepcopy(self.k), len(self.history) - 1)
         return rr
 
     def restore_best(self) -> RoundResult | None:
+        """The best round's networks (a copy: restarts may have changed the architecture)."""
         if self.best is None:
             return None
-        self.z.load_state_dict(self.best[1])
-        self.k.load_state_dict(self.best[2])
+        self.z, self.k = copy.deepcopy(self.best[1]), copy.deepcopy(self.best[2])
         return self.history[self.best[3]]
 
     # ------------------------------------------------------------------------------ checkpoints
@@ -309,6 +392,8 @@ class Trainer:
     def save(self, path: Path) -> None:
         state = {
             "config": self.cfg.to_json(),
+            "restarts": self.restarts,
+            "restart_round": self.restart_round,
             "z": self.z.state_dict(),
             "k": self.k.state_dict(),
             "opt_z": self.opt_z.state_dict(),
@@ -326,6 +411,9 @@ class Trainer:
 
     def load(self, path: Path) -> None:
         state = torch.load(path, weights_only=False, map_location=self.device)
+        self.restarts = state.get("restarts", 0)
+        self.restart_round = state.get("restart_round", 0)
+        self.init_networks()
         self.z.load_state_dict(state["z"])
         self.k.load_state_dict(state["k"])
         self.opt_z.load_state_dict(state["opt_z"])
@@ -338,6 +426,75 @@ class Trainer:
         self.best = state["best"]
 
 
+def narrowed(source: System, box: list[list[float]] | None) -> System:
+    """The source on a smaller box (``source_box``): its initial set cut to the box. The box must lie
+    inside the case's (where the dynamics and constants are declared)."""
+    if box is None:
+        return source
+    if len(box) != source.n:
+        raise SettingError(f"source_box has {len(box)} dimensions, the source has {source.n}")
+    new = Box([b[0] for b in box], [b[1] for b in box])
+    if not source.states.contains(new):
+        raise SettingError(f"source_box {new} is not inside the case's source box {source.states}")
+    lo, hi = np.maximum(source.initial.low, new.low), np.minimum(source.initial.high, new.high)
+    if np.any(lo > hi):
+        raise SettingError(f"source_box {new} does not meet the source's initial set {source.initial}")
+    return dataclasses.replace(source, states=new, initial=Box(lo, hi))
+
+
+GUESS_LAMBDAS = (0.5, 0.3, 0.7)  # the closed loop's contraction per restart of the linear guess
+
+
+def initial_guess(cfg: TrainConfig, target: System, source: System, restart: int) -> LinearGuess | None:
+    """The linear guess for restart ``restart`` (None: random weights), as ``cfg.init`` asks."""
+    if cfg.init == "random" or not cfg.skip or restart >= len(GUESS_LAMBDAS):
+        return None
+    try:
+        g = linear_guess(target, source, cfg.epsilon, lam=GUESS_LAMBDAS[restart])
+    except (np.linalg.LinAlgError, ValueError):
+        g = None
+    if g is None or not np.all(np.isfinite(g.gains)) or not np.all(np.isfinite(g.faces)):
+        if cfg.init == "linear":
+            raise SettingError("init = linear: the linearised pair has no finite Girard-Pappas interface")
+        return None
+    if cfg.init == "auto" and g.residual > 1e-6 * max(1.0, float(np.abs(g.gains).max())):
+        return None  # the linearised systems do not match: the guess would not be a simulation
+    return g
+
+
+ADVICE = {
+    "c2": "C2 (initial cells related to a witness): shrink initial_step, or the source box (source_box)",
+    "slack": "the grid's slack L_h L_x r + ... is at least epsilon: shrink state_step or input_step",
+    "b_domain": "C3 (b) successors inside X: widen the target's box in the case, or shrink min_state_step",
+    "c_output": "C3 (c) outputs within epsilon: shrink min_state_step / min_input_step, or raise epsilon",
+    "d_relation": "C3 (d) successors related: shrink min_state_step / min_input_step, or the source box",
+}
+
+
+def advice(tr: Trainer, rr: RoundResult) -> str:
+    """What failed in a round, the dominant term of its margin and which setting shrinks it (one line)."""
+    if rr.passed:
+        return "all checks pass"
+    if not rr.complete:
+        return "the round was cut by the budget (not a pass): raise max_minutes, or shrink the source box"
+    t, s = tr.t, tr.s
+    kappa = rr.LK * max(tr.r, tr.rho_j)
+    terms = {
+        "L_h L_x r (target cell radius)": t.lipschitz.h * t.lipschitz.x * tr.r,
+        "L_h L_u L_K r (K's variation over a cell)": t.lipschitz.h * t.lipschitz.u * kappa,
+        "L_h^ (L_x^ r + L_u^ rho) (source cell radius)": s.lipschitz.h * (s.lipschitz.x * tr.r + s.lipschitz.u * tr.rho_j),
+    }
+    dom = max(terms, key=terms.get)
+    if rr.c2_failed:
+        what = f"{rr.c2_failed} initial cells fail: {ADVICE['c2']}"
+    elif not rr.slack_ok:
+        what = ADVICE["slack"]
+    else:
+        name = max(rr.sub_failed, key=rr.sub_failed.get) if rr.sub_failed else "c_output"
+        what = f"{rr.sub_failed.get(name, 0):,} pairs fail {ADVICE[name]}"
+    return f"{what}; dominant root-cell term {dom} = {terms[dom]:.3g} (epsilon {tr.cfg.epsilon:g})"
+
+
 def train(
     cfg: TrainConfig,
     pair: Pair,
@@ -345,13 +502,34 @@ def train(
     resume: Path | None = None,
     checkpoint: Path | None = None,
     say: Callable[[str], None] = lambda s: None,
+    deadline: float | None = None,
+    reserve: float | None = None,
 ) -> Trainer:
-    """Run rounds until an in-process PASS, ``max_rounds`` or ``max_minutes``; keep the best attempt."""
+    """Run rounds until an in-process PASS, ``max_rounds`` or the budget; keep the best attempt.
+
+    ``deadline`` (perf_counter seconds; default: now + max_minutes) bounds everything here, checks
+    included; ``reserve`` seconds before it are left for the export. On Ctrl-C (KeyboardInterrupt) the
+    loop stops, ``interrupted`` is set, and the best attempt and a checkpoint are still there."""
+    start = time.perf_counter()
+    if deadline is None:
+        deadline = start + cfg.max_minutes * 60
+    if reserve is None:
+        reserve = min(30.0, 0.1 * cfg.max_minutes * 60)
+    work_until = deadline - reserve
     tr = Trainer(cfg, pair)
+    tr.interrupted = False
     say(
         f"T-cover: {tr.tcover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
         + (" (a sample of the cover)" if tr.cover_sampled else "")
         + f"; {len(tr.uc):,} input cells"
+    )
+    say(
+        "start: "
+        + (
+            f"the linear (Girard-Pappas) guess, lambda {tr.guess.lam:g}, {len(tr.guess.bounds)} relation faces"
+            if tr.guess is not None
+            else "random weights"
+        )
     )
     if not tr.round_complete:
         say(
@@ -359,21 +537,31 @@ def train(
         )
     if resume is not None:
         tr.load(resume)
-    t0 = time.perf_counter()
     rounds = len(tr.history)
-    start_rounds = rounds
-    while True:
-        last = tr.train_steps(cfg.round_every)
-        rr = tr.certify_round()
-        rounds += 1
+    try:
+        first = tr.guess is not None and resume is None
+        while True:
+            # A guess is checked as it is before any step (it may certify already).
+            last = {"phase": "guess"} if first else tr.train_steps(cfg.round_every, work_until)
+            first = False
+            rr = tr.certify_round(deadline=work_until, progress=say)
+            rounds += 1
+            if checkpoint is not None:
+                tr.save(checkpoint)
+            if on_round:
+                on_round(rr, last)
+            say("  " + advice(tr, rr))
+            if rr.passed or rounds >= cfg.max_rounds or time.perf_counter() >= work_until:
+                break
+            why = tr.collapsed()
+            if why is not None:
+                say(f"  collapse: {why}; restarting from another guess")
+                tr.restart()
+                first = tr.guess is not None
+    except KeyboardInterrupt:
+        tr.interrupted = True
+        say("interrupted: writing the best attempt so far and a checkpoint")
         if checkpoint is not None:
             tr.save(checkpoint)
-        if on_round:
-            on_round(rr, last)
-        elapsed = (time.perf_counter() - t0) / 60
-        per_round = elapsed / max(rounds - start_rounds, 1)
-        # Stop at a PASS, at the round limit, or when another round would overrun the budget.
-        if rr.passed or rounds >= cfg.max_rounds or elapsed + per_round > cfg.max_minutes:
-            break
     tr.restore_best()
     return tr
