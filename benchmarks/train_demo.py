@@ -29,7 +29,8 @@ def main() -> None:
     for seed in args.seeds:
         out = Path(args.out) / f"seed{seed}"
         t = time.perf_counter()
-        subprocess.run([bindir / "nsr-train", "--out", str(out), "--seed", str(seed), "-q"], check=True)
+        # nsr-train exits 1 when its in-process check did not pass (the best attempt is still written)
+        subprocess.run([bindir / "nsr-train", "--out", str(out), "--seed", str(seed), "-q"], check=False)
         wall = time.perf_counter() - t
         rc = subprocess.run(
             [bindir / "nsr-certify", out / "model.onnx", out / "manifest.json", "-q"], capture_output=True

@@ -78,7 +78,9 @@ def test_an_unknown_setting_in_a_case_is_refused_with_one_line(tmp_path):
         load_config(str(case), None, "default", {})
     res = _cli([str(case), "--out", str(tmp_path / "o")])
     assert res.exit_code == 3, res.output
-    assert res.output.strip().splitlines() == ["nsr-train: bad input: bad_case.py: defaults.epsilonn is not a training setting"]
+    assert res.output.strip().splitlines() == [
+        "nsr-train: bad input: bad_case.py: defaults.epsilonn is not a training setting"
+    ]
     assert not (tmp_path / "o" / "manifest.json").exists()
 
 
@@ -120,7 +122,9 @@ def test_exit_code_says_whether_the_in_process_check_passed(tmp_path):
     assert "linear (Girard-Pappas) guess" in res.output
     out = CliRunner().invoke(certify, [str(tmp_path / "g" / "model.onnx"), str(tmp_path / "g" / "manifest.json")])
     assert out.exit_code == 0 and "verdict: PASS" in out.output, out.output
-    res = _cli(["linear", "--out", str(tmp_path / "r"), "--init", "random", "--max-rounds", "1", "--config", _tiny(tmp_path)])
+    res = _cli(
+        ["linear", "--out", str(tmp_path / "r"), "--init", "random", "--max-rounds", "1", "--config", _tiny(tmp_path)]
+    )
     assert res.exit_code == 1, res.output
     assert (tmp_path / "r" / "manifest.json").is_file() and (tmp_path / "r" / "checkpoint.pt").is_file()
     assert "did not pass" in res.output and "C3 (" in res.output or "C2 (" in res.output
@@ -149,7 +153,18 @@ def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
 def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "trainer.cli", "linear", "--out", str(tmp_path), "--init", "random", "--config", _tiny(tmp_path)],
+        [
+            sys.executable,
+            "-m",
+            "trainer.cli",
+            "linear",
+            "--out",
+            str(tmp_path),
+            "--init",
+            "random",
+            "--config",
+            _tiny(tmp_path),
+        ],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -229,7 +244,9 @@ def test_advice_names_the_failing_check_and_the_setting():
     from trainer.train import RoundResult, Trainer, advice
 
     tr = Trainer(load_config("linear", None, "default", {}), cases.load("linear"))
-    r = RoundResult(0, 0.0, False, 0, 7, 100, True, 1.0, 1.0, sub_failed={"b_domain": 0, "c_output": 7, "d_relation": 2})
+    r = RoundResult(
+        0, 0.0, False, 0, 7, 100, True, 1.0, 1.0, sub_failed={"b_domain": 0, "c_output": 7, "d_relation": 2}
+    )
     line = advice(tr, r)
     assert "7 pairs fail C3 (c)" in line and "min_state_step" in line and "dominant root-cell term" in line
     r = RoundResult(0, 0.0, False, 3, 0, 100, True, 1.0, 1.0)

@@ -84,6 +84,12 @@ def _default(key: str, text: str) -> str:
     help="Certify a smaller source box: H for [-H, H] in every dimension, or LO:HI per dimension. Default: the case's or --config's, else the case's own box.",
 )
 @click.option(
+    "--target-box",
+    default=None,
+    metavar="H|LO:HI,...",
+    help="The target's box X for the certificate (inside the case's), as --source-box. Default: the case's or --config's, else the case's own box.",
+)
+@click.option(
     "--init",
     type=click.Choice(["auto", "linear", "random"]),
     default=None,
@@ -127,6 +133,7 @@ def main(
     min_state_step,
     min_input_step,
     source_box,
+    target_box,
     init,
     max_minutes,
     max_rounds,
@@ -151,6 +158,7 @@ def main(
         min_state_step=min_state_step,
         min_input_step=min_input_step,
         source_box=source_box,
+        target_box=target_box,
         init=init,
         max_minutes=max_minutes,
         max_rounds=max_rounds,
@@ -238,9 +246,7 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool, t0: 
             )
 
     try:
-        tr = train(
-            cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say, deadline=deadline
-        )
+        tr = train(cfg, pair, on_round, resume=ckpt if resume else None, checkpoint=ckpt, say=say, deadline=deadline)
     finally:
         if bar is not None:
             bar.stop()

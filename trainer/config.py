@@ -37,6 +37,7 @@ class TrainConfig:
     # The source box to certify, [[low, high], ...] per source state (None: the case's own Xh). The
     # source's initial set is cut to it; the claim (the manifest's boxes) names the box certified.
     source_box: list[list[float]] | None = None
+    target_box: list[list[float]] | None = None  # the same for the target's X (room for the relation)
     eta: float = 0.05  # the paper's robustness parameter: logit margins are scaled from it
     gamma: float = 0.02  # the paper's output margin (n_cond2 / n_cond3 threshold: eps - gamma)
     z_hidden: list[int] = field(default_factory=lambda: [16, 16])
@@ -87,12 +88,16 @@ CASE_DEFAULTS: dict[str, dict] = {
         "max_minutes": 5.0,
     },
     # The whole Xh = [-0.5, 0.5]^2 is out of reach on 2 cores (README "Figures"); the certified box.
-    "pendulum": {"source_box": [[-0.25, 0.25], [-0.25, 0.25]], "max_minutes": 20.0},
+    # The target box keeps the relation's room around it (eps in the angle, 0.75 in the rate, plus the
+    # successors), as examples/build_pendulum.py does.
+    "pendulum": {
+        "source_box": [[-0.25, 0.25], [-0.25, 0.25]],
+        "target_box": [[-0.35, 0.35], [-1.2, 1.2]],
+        "max_minutes": 20.0,
+    },
 }
 
-_NUMBERS = {
-    f.name for f in dataclasses.fields(TrainConfig) if f.type in ("float", "int", "float | None", "int | None")
-}
+_NUMBERS = {f.name for f in dataclasses.fields(TrainConfig) if f.type in ("float", "int", "float | None", "int | None")}
 _INT_LISTS = {"z_hidden", "k_hidden"}
 
 
@@ -107,12 +112,12 @@ def _check(where: str, key: str, val, prefix: str = ""):
         isinstance(val, list) and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in val)
     ):
         raise FormatError(where, key, f"must be a list of positive integers, got {val!r}")
-    if key == "source_box" and val is not None:
-        val = parse_box(val, where)
+    if key in ("source_box", "target_box") and val is not None:
+        val = parse_box(val, where, key)
     return val
 
 
-def parse_box(val, where: str = "flags") -> list[list[float]]:
+def parse_box(val, where: str = "flags", key: str = "source_box") -> list[list[float]]:
     """A box as [[low, high], ...]; from a string "LO:HI,LO:HI" or one number H ([-H, H] in every dimension
     is written as the list of its one pair, widened to the source's dimension when the case is known)."""
     if isinstance(val, str):
@@ -123,7 +128,7 @@ def parse_box(val, where: str = "flags") -> list[list[float]]:
             else:
                 val = [[float(a) for a in part.split(":")] for part in val.split(",")]
         except ValueError:
-            raise FormatError(where, "source_box", f"must be H or LO:HI,LO:HI,..., got {val!r}") from None
+            raise FormatError(where, key, f"must be H or LO:HI,LO:HI,..., got {val!r}") from None
     if isinstance(val, (int, float)) and not isinstance(val, bool):
         val = [[-float(val), float(val)]]
     ok = isinstance(val, list) and len(val) > 0
@@ -135,7 +140,7 @@ def parse_box(val, where: str = "flags") -> list[list[float]]:
         for p in val
     )
     if not ok:
-        raise FormatError(where, "source_box", f"must be a list of [low, high] pairs with low <= high, got {val!r}")
+        raise FormatError(where, key, f"must be a list of [low, high] pairs with low <= high, got {val!r}")
     return [[float(p[0]), float(p[1])] for p in val]
 
 
@@ -150,9 +155,7 @@ def read_file(config_file: str) -> dict:
     return {key: _check(path.name, key, val) for key, val in data.items()}
 
 
-def load_config(
-    case: str | None, config_file: str | None, preset: str, overrides: dict, pair=None
-) -> TrainConfig:
+def load_config(case: str | None, config_file: str | None, preset: str, overrides: dict, pair=None) -> TrainConfig:
     """Built-in values, then the case's ``Pair.defaults``, the trainer's table for the case, the preset,
     the TOML file and the flags that were given (``overrides``, None: not given). ``pair`` is the loaded
     case (loaded here from the case name and constants when not given)."""
@@ -178,8 +181,8 @@ def load_config(
     sources = {f.name: "built-in" for f in dataclasses.fields(TrainConfig)}
     for label, layer in layers:
         for key, val in layer.items():
-            if label == "flag" and key == "source_box":
-                val = parse_box(val, "--source-box")
+            if label == "flag" and key in ("source_box", "target_box"):
+                val = parse_box(val, "--" + key.replace("_", "-"), key)
             values[key] = val
             sources[key] = label
     values["case"] = name
@@ -187,6 +190,8 @@ def load_config(
     cfg = dataclasses.replace(TrainConfig(), **values)
     if cfg.source_box is not None and len(cfg.source_box) == 1 and pair.source.n > 1:
         cfg.source_box = cfg.source_box * pair.source.n
+    if cfg.target_box is not None and len(cfg.target_box) == 1 and pair.target.n > 1:
+        cfg.target_box = cfg.target_box * pair.target.n
     object.__setattr__(cfg, "_sources", sources)
     origin = config_file or "flags"
     for key in ("min_state_step", "min_input_step"):
@@ -211,6 +216,7 @@ def describe(cfg: TrainConfig) -> list[str]:
         "min_state_step",
         "min_input_step",
         "source_box",
+        "target_box",
         "eta",
         "gamma",
         "init",

@@ -40,16 +40,29 @@ class LinearGuess:
 def _jacobian(fn, x0: np.ndarray, u0: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A, B and the offset d of f(x, u) ~ A x + B u + d at (x0, u0), by central differences."""
     f0 = fn(x0[None], u0[None], np)[0]
-    A = np.stack([(fn((x0 + h * e)[None], u0[None], np)[0] - fn((x0 - h * e)[None], u0[None], np)[0]) / (2 * h)
-                  for e in np.eye(len(x0))], axis=1)
-    B = np.stack([(fn(x0[None], (u0 + h * e)[None], np)[0] - fn(x0[None], (u0 - h * e)[None], np)[0]) / (2 * h)
-                  for e in np.eye(len(u0))], axis=1)
+    A = np.stack(
+        [
+            (fn((x0 + h * e)[None], u0[None], np)[0] - fn((x0 - h * e)[None], u0[None], np)[0]) / (2 * h)
+            for e in np.eye(len(x0))
+        ],
+        axis=1,
+    )
+    B = np.stack(
+        [
+            (fn(x0[None], (u0 + h * e)[None], np)[0] - fn(x0[None], (u0 - h * e)[None], np)[0]) / (2 * h)
+            for e in np.eye(len(u0))
+        ],
+        axis=1,
+    )
     return A, B, f0 - A @ x0 - B @ u0
 
 
 def _output_matrix(sys: System, x0: np.ndarray, h: float = 1e-6) -> np.ndarray:
     return np.stack(
-        [(sys.output((x0 + h * e)[None], np)[0] - sys.output((x0 - h * e)[None], np)[0]) / (2 * h) for e in np.eye(sys.n)],
+        [
+            (sys.output((x0 + h * e)[None], np)[0] - sys.output((x0 - h * e)[None], np)[0]) / (2 * h)
+            for e in np.eye(sys.n)
+        ],
         axis=1,
     )
 

@@ -46,6 +46,7 @@ from trainer.nets import Net, PolytopeZ
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
+ROUND_ROOT_CELLS = 8  # adaptive rounds: root cells per block (a root is a whole tree: the budget cuts between blocks)
 
 
 @dataclass
@@ -106,7 +107,7 @@ class Trainer:
         self.cfg, self.pair = cfg, pair
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        t, s = pair.target, narrowed(pair.source, cfg.source_box)
+        t, s = narrowed(pair.target, cfg.target_box, "target_box"), narrowed(pair.source, cfg.source_box)
         self.t, self.s = t, s
         self.device = torch.device(resolve_device(cfg.device))
         self.restarts = 0
@@ -150,9 +151,8 @@ class Trainer:
             raise SettingError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
         self.ugrid = self.problem.ugrid
         self.uc = self.problem.ucentres
-        J = len(self.uc)
         # Adaptive roots cost a tree each: small blocks, so that the budget can cut a round between them.
-        all_blocks = self.tcover.blocks(cfg.chunk_size if self.problem.refine is None else max(1, cfg.chunk_size // (8 * J)))
+        all_blocks = self.tcover.blocks(cfg.chunk_size if self.problem.refine is None else ROUND_ROOT_CELLS)
         per_block = max(1, self.tcover.candidates // max(len(all_blocks), 1)) * len(self.uc)
         limit = max(1, MAX_ROUND_PAIRS // per_block)
         self.round_blocks = (
@@ -426,20 +426,21 @@ class Trainer:
         self.best = state["best"]
 
 
-def narrowed(source: System, box: list[list[float]] | None) -> System:
-    """The source on a smaller box (``source_box``): its initial set cut to the box. The box must lie
-    inside the case's (where the dynamics and constants are declared)."""
+def narrowed(system: System, box: list[list[float]] | None, key: str = "source_box") -> System:
+    """The system on a smaller box (``source_box``, ``target_box``): its initial set cut to the box. The
+    box must lie inside the case's (where the dynamics and constants are declared)."""
     if box is None:
-        return source
-    if len(box) != source.n:
-        raise SettingError(f"source_box has {len(box)} dimensions, the source has {source.n}")
+        return system
+    which = key.split("_")[0]
+    if len(box) != system.n:
+        raise SettingError(f"{key} has {len(box)} dimensions, the {which} has {system.n}")
     new = Box([b[0] for b in box], [b[1] for b in box])
-    if not source.states.contains(new):
-        raise SettingError(f"source_box {new} is not inside the case's source box {source.states}")
-    lo, hi = np.maximum(source.initial.low, new.low), np.minimum(source.initial.high, new.high)
+    if not system.states.contains(new):
+        raise SettingError(f"{key} {new} is not inside the case's {which} box {system.states}")
+    lo, hi = np.maximum(system.initial.low, new.low), np.minimum(system.initial.high, new.high)
     if np.any(lo > hi):
-        raise SettingError(f"source_box {new} does not meet the source's initial set {source.initial}")
-    return dataclasses.replace(source, states=new, initial=Box(lo, hi))
+        raise SettingError(f"{key} {new} does not meet the {which}'s initial set {system.initial}")
+    return dataclasses.replace(system, states=new, initial=Box(lo, hi))
 
 
 GUESS_LAMBDAS = (0.5, 0.3, 0.7)  # the closed loop's contraction per restart of the linear guess
@@ -482,7 +483,8 @@ def advice(tr: Trainer, rr: RoundResult) -> str:
     terms = {
         "L_h L_x r (target cell radius)": t.lipschitz.h * t.lipschitz.x * tr.r,
         "L_h L_u L_K r (K's variation over a cell)": t.lipschitz.h * t.lipschitz.u * kappa,
-        "L_h^ (L_x^ r + L_u^ rho) (source cell radius)": s.lipschitz.h * (s.lipschitz.x * tr.r + s.lipschitz.u * tr.rho_j),
+        "L_h^ (L_x^ r + L_u^ rho) (source cell radius)": s.lipschitz.h
+        * (s.lipschitz.x * tr.r + s.lipschitz.u * tr.rho_j),
     }
     dom = max(terms, key=terms.get)
     if rr.c2_failed:
