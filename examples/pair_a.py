@@ -19,7 +19,8 @@ Constants (infinity norm, largest absolute Jacobian row sum): target p row 1 + t
 1 - 0.3 tau = 0.97: L_x = 1.1, L_u = 1.2 tau = 0.12; source L_x = 1.1, L_u = tau = 0.1; L_h = 1.
 
 Train and certify: nsr-train examples/pair_a.py --out out/pair_a, then nsr-certify out/pair_a/model.onnx
-out/pair_a/manifest.json (``defaults`` below are the settings nsr-train uses).
+out/pair_a/manifest.json (``defaults`` below are the settings nsr-train uses: the certificate claims the
+smaller boxes Xh = [-0.25, 0.25]^2 and X = [-0.4, 0.4] x [-0.85, 0.85]).
 """
 
 from __future__ import annotations
@@ -81,6 +82,11 @@ def make(constants: str = "sound") -> Pair:
             "initial_step": 0.05,
             "min_state_step": 0.05 / 16,
             "min_input_step": 0.1 / 16,
+            # The certified boxes (the whole Xh is out of reach on 2 cores): Xh = [-0.25, 0.25]^2, and X
+            # with the relation's room around it (|e| <= 0.1, |e_w| <= 0.5, plus the successors).
+            "source_box": [[-0.25, 0.25], [-0.25, 0.25]],
+            "target_box": [[-0.4, 0.4], [-0.85, 0.85]],
+            "max_minutes": 20.0,
         },
         source_file=__file__,
     )

@@ -140,7 +140,19 @@ def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
     """Pair A's adaptive round takes minutes; a 0.15-minute budget cuts it, and the run still writes the
     best attempt and a checkpoint, and exits 1 (the cut round is not a pass)."""
     t = time.perf_counter()
-    res = _cli([PAIR_A, "--out", str(tmp_path), "--max-minutes", "0.15"])
+    res = _cli(
+        [
+            PAIR_A,
+            "--out",
+            str(tmp_path),
+            "--max-minutes",
+            "0.15",
+            "--source-box",
+            "0.5",
+            "--target-box",
+            "-0.7:0.7,-1.5:1.5",
+        ]
+    )
     wall = time.perf_counter() - t
     assert res.exit_code == 1, res.output
     assert wall < 0.15 * 60 + 15, (wall, res.output)
@@ -251,3 +263,17 @@ def test_advice_names_the_failing_check_and_the_setting():
     assert "7 pairs fail C3 (c)" in line and "min_state_step" in line and "dominant root-cell term" in line
     r = RoundResult(0, 0.0, False, 3, 0, 100, True, 1.0, 1.0)
     assert "initial_step" in advice(tr, r)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["pendulum", PAIR_A])
+def test_issue_18_pairs_train_and_certify_with_no_other_flag(tmp_path, case):
+    """The done-when of issue 18: nsr-train CASE --out D, then nsr-certify: PASS (minutes on 2 cores)."""
+    from click.testing import CliRunner
+
+    from certifier.cli import main as certify
+
+    res = _cli([case, "--out", str(tmp_path), "-q"])
+    assert (tmp_path / "manifest.json").is_file(), res.output
+    out = CliRunner().invoke(certify, [str(tmp_path / "model.onnx"), str(tmp_path / "manifest.json")])
+    assert out.exit_code == 0 and "verdict: PASS" in out.output, out.output
