@@ -125,7 +125,9 @@ def test_demo_trains_to_a_certificate_nsr_certify_accepts(tmp_path):
     from certifier.cli import main as certify
     from trainer.cli import main as train_cli
 
-    res = CliRunner().invoke(train_cli, ["--out", str(tmp_path), "--seed", "0", "--max-minutes", "5"])
+    # The budget now bounds the whole run, checks included: room for a loaded 2-core machine (it stops at
+    # the first in-process PASS, in well under a minute unloaded).
+    res = CliRunner().invoke(train_cli, ["--out", str(tmp_path), "--seed", "0", "--max-minutes", "10"])
     assert res.exit_code == 0, res.output
     out = CliRunner().invoke(certify, [str(tmp_path / "model.onnx"), str(tmp_path / "manifest.json")])
     assert out.exit_code == 0, out.output

@@ -89,12 +89,19 @@ class Net(nn.Module):
         return P.sum(dim=1).max()
 
     def export(self) -> Network:
-        """The exact ReLU chain (Gemm/Relu/clamp) computing this network on the boxes."""
+        """The exact ReLU chain (Gemm/Relu/clamp) computing this network on the boxes. With the MLP's
+        output layer exactly zero (a linear guess not yet trained), the chain is the one affine layer it
+        computes: the same function and bound, fewer units for the certifier to relax and round."""
         with torch.no_grad():
             mats = [(W.detach().cpu().numpy().copy(), b.detach().cpu().numpy().copy()) for W, b in self.folded()]
             d = mats[0][0].shape[1]
             M = self.skip_bias
             layers = []
+            if self.skip is not None and not np.any(mats[-1][0]):
+                A = self.skip.weight.detach().cpu().numpy().copy()
+                c = self.skip.bias.detach().cpu().numpy().copy()
+                layers.append(Affine(A, mats[-1][1] + c))
+                mats = []
             n_layers = len(mats)
             for i, (W, b) in enumerate(mats):
                 last = i == n_layers - 1
