@@ -36,6 +36,7 @@ def report_without_meta(path: Path) -> dict:
     return {k: v for k, v in doc.items() if k != "meta"}
 
 
+@pytest.mark.slow  # end to end, minutes: the second tier
 @pytest.mark.parametrize("planted", [{}, {"k_gain": 0.6}])
 def test_the_cluster_report_is_the_local_one(tmp_path, cluster, planted):
     model, manifest = build_linear(tmp_path, **planted)

@@ -192,6 +192,7 @@ def report_without_meta(path):
     return rep
 
 
+@pytest.mark.slow  # end to end, minutes: the second tier
 def test_same_verdict_and_numbers_for_any_chunk_size_and_worker_count(tmp_path):
     """Chunk sizes 1000 and 65536, workers 1 and 2: identical JSON apart from timings (meta),
     on a certificate that fails (so worst cells and margins are compared too)."""

@@ -101,9 +101,11 @@ def test_a_checkpoint_of_another_run_is_refused(tmp_path):
 def test_a_signal_stops_every_worker(tmp_path, sig, code):
     model, manifest = build_linear(tmp_path, grid=dict(state_step=0.01))
     proc = nsr_certify(model, manifest, "--workers", "2", "--chunk-size", "2000", "--quiet")
-    wait_for(lambda: len(children(proc.pid)) >= 2)
+    # nsr-certify's work runs in a supervised child (formats.supervisor): the pool's workers are its children
+    grandchildren = lambda: [g for c in children(proc.pid) for g in children(c)]  # noqa: E731
+    wait_for(lambda: len(grandchildren()) >= 2)
     time.sleep(1.0)
-    workers = children(proc.pid)
+    workers = children(proc.pid) + grandchildren()
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err

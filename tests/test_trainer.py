@@ -118,6 +118,7 @@ def test_resume_continues_where_it_stopped(tmp_path):
     assert again.iteration == 40 and len(again.history) == 2
 
 
+@pytest.mark.slow  # end to end, minutes: the second tier
 def test_demo_trains_to_a_certificate_nsr_certify_accepts(tmp_path):
     """The issue's end-to-end: nsr-train --out DIR, then nsr-certify DIR/model.onnx DIR/manifest.json."""
     from click.testing import CliRunner
