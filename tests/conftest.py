@@ -10,6 +10,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
 
+# The linear certificate on a grid twice as coarse as the example's: it still passes (25,000 cells
+# instead of 100,000, about 2 s instead of 9), for tests that need a run, not the example's figures.
+COARSE = {"state_step": 0.04, "input_step": 0.04, "initial_step": 0.04}
+
 
 @pytest.fixture(scope="session")
 def linear_cert(tmp_path_factory):

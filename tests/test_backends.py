@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from conftest import build_linear
+from conftest import COARSE, build_linear
 
 distributed = pytest.importorskip("distributed")
 
@@ -39,11 +39,11 @@ def report_without_meta(path: Path) -> dict:
 @pytest.mark.slow  # end to end, minutes: the second tier
 @pytest.mark.parametrize("planted", [{}, {"k_gain": 0.6}])
 def test_the_cluster_report_is_the_local_one(tmp_path, cluster, planted):
-    model, manifest = build_linear(tmp_path, **planted)
+    model, manifest = build_linear(tmp_path, grid=COARSE, **planted)
     local, remote = tmp_path / "local.json", tmp_path / "remote.json"
-    code_l, _ = certify(model, manifest, "--workers", "1", "--chunk-size", "4000", "--json", local)
+    code_l, _ = certify(model, manifest, "--workers", "1", "--chunk-size", "1000", "--json", local)
     code_r, out = certify(
-        model, manifest, "--cluster", cluster.scheduler_address, "--chunk-size", "4000", "--json", remote
+        model, manifest, "--cluster", cluster.scheduler_address, "--chunk-size", "1000", "--json", remote
     )
     assert code_l == code_r == (1 if planted else 0), out
     assert report_without_meta(local) == report_without_meta(remote)
@@ -110,8 +110,8 @@ def test_a_killed_worker_does_not_change_the_report(tmp_path, cluster):
     from certifier.load import load
     from certifier.report import build_report
 
-    model, manifest = build_linear(tmp_path, grid={"state_step": 0.015})
-    local = build_report(load(model, manifest), run(load(model, manifest), Options(workers=1, chunk_size=2000)), {})
+    model, manifest = build_linear(tmp_path, grid=COARSE)
+    local = build_report(load(model, manifest), run(load(model, manifest), Options(workers=1, chunk_size=500)), {})
     with distributed.Client(cluster.scheduler_address, set_as_default=False) as client:
         pids = sorted(client.run(os.getpid).values())
     killed = []
@@ -122,7 +122,7 @@ def test_a_killed_worker_does_not_change_the_report(tmp_path, cluster):
             killed.append((done, total))
 
     loaded = load(model, manifest)
-    out = run(loaded, Options(chunk_size=2000, cluster=cluster.scheduler_address), progress=progress)
+    out = run(loaded, Options(chunk_size=500, cluster=cluster.scheduler_address), progress=progress)
     remote = build_report(loaded, out, {})
     assert killed and killed[0][0] < killed[0][1]  # it happened with blocks still to run
     assert out.passed

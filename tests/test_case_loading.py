@@ -206,7 +206,16 @@ def test_case_code_that_ends_the_process_at_import_is_exit_4(tmp_path, code, how
     model, manifest, case = linear_certificate(tmp_path)
     case.write_text(code + LINEAR_CASE)
     pin(manifest, "case.py:make", case)
-    res = certify(model, manifest, "--workers", "1")
+    import faulthandler
+
+    # pytest's faulthandler would print the forked child's planted segfault as if the suite had crashed
+    was = faulthandler.is_enabled()
+    faulthandler.disable()
+    try:
+        res = certify(model, manifest, "--workers", "1")
+    finally:
+        if was:
+            faulthandler.enable()
     assert res.exit_code == 4, res.output
     last = res.output.strip().splitlines()[-1]
     assert "ended with no verdict" in last and how in last and "verdict: PASS" not in res.output

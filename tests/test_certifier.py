@@ -8,7 +8,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
-from conftest import build_linear
+from conftest import COARSE, build_linear
 from onnx import numpy_helper
 
 from certifier.cli import main
@@ -36,26 +36,42 @@ def test_hand_written_linear_certificate_passes(linear_cert):
     assert all(v >= 0 for v in c3.margins.values())
 
 
-@pytest.mark.parametrize("name", ["linear", "demo"])
-def test_shipped_examples_pass(name):
+def test_shipped_linear_example_passes():
     """The shipped certificates stay valid (they pin the case files' hashes: rebuild after edits)."""
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1] / "examples" / name
+    root = Path(__file__).resolve().parents[1] / "examples" / "linear"
     out = certify(root / "model.onnx", root / "manifest.json")
     assert out.passed, [c.reasons for c in out.checks]
 
 
+@pytest.mark.parametrize("name", ["demo", "demo-adaptive", "pendulum"])
+def test_shipped_examples_still_pin_their_case_files(name):
+    """C0 and C1 of every other shipped certificate (hashes, dimensions, boxes, the constant audit): an
+    edit of a case file or of the networks' reading shows here in seconds. Their whole check is .ci/run's
+    gate (demo, demo-adaptive) and the benchmark (pendulum)."""
+    from pathlib import Path
+
+    from certifier.engine import check_c0, check_c1
+
+    root = Path(__file__).resolve().parents[1] / "examples" / name
+    loaded = load(root / "model.onnx", root / "manifest.json")
+    c0, _, _ = check_c0(loaded, True)
+    c1 = check_c1(loaded, 4000)
+    assert c0.passed and c1.passed, c0.reasons + c1.reasons
+
+
 @pytest.mark.parametrize(
-    "bug, sub",
+    "bug, sub, grid",
     [
-        (dict(k_gain=0.6), "c_output"),  # wrong K gain
-        (dict(k_bias=0.6), "c_output"),  # a bias on K
-        (dict(ignore_q=True), "c_output"),  # V's region wider than the invariant set
+        (dict(k_gain=0.6), "c_output", COARSE),  # wrong K gain
+        (dict(k_bias=0.6), "c_output", COARSE),  # a bias on K
+        # V's region wider than the invariant set: only the example's grid has a violated centre.
+        (dict(ignore_q=True), "c_output", None),
     ],
 )
-def test_planted_interface_and_relation_bugs_fail_c3(tmp_path, bug, sub):
-    out = certify(*build_linear(tmp_path, **bug))
+def test_planted_interface_and_relation_bugs_fail_c3(tmp_path, bug, sub, grid):
+    out = certify(*build_linear(tmp_path, grid=grid, **bug))
     assert failing(out) == ["C3"]
     c3 = check(out, "C3")
     assert c3.counts[f"{sub}_failed"] > 0 and c3.counts[f"{sub}_violated"] > 0
@@ -134,7 +150,7 @@ def test_successors_leaving_x_fail_c3_b(tmp_path):
     import dataclasses
 
     narrow = dataclasses.replace(spec, states=cases.Box([-0.9, -1.0], [0.9, 1.0]))
-    out = certify(*build_linear(tmp_path, target=narrow))
+    out = certify(*build_linear(tmp_path, target=narrow, grid=COARSE))
     assert failing(out) == ["C3"]
     c3 = check(out, "C3")
     assert c3.counts["b_domain_violated"] > 0
@@ -194,7 +210,7 @@ def report_without_meta(path):
 
 @pytest.mark.slow  # end to end, minutes: the second tier
 def test_same_verdict_and_numbers_for_any_chunk_size_and_worker_count(tmp_path):
-    """Chunk sizes 1000 and 65536, workers 1 and 2: identical JSON apart from timings (meta),
+    """Chunk sizes 1000 and 8192, workers 1 and 2: identical JSON apart from timings (meta),
     on a certificate that fails (so worst cells and margins are compared too)."""
     import dataclasses
 
@@ -202,11 +218,12 @@ def test_same_verdict_and_numbers_for_any_chunk_size_and_worker_count(tmp_path):
     from certifier.report import build_report
     from formats.certificate import system_spec
 
-    # The source box is its initial box (half the T-cover), still several blocks of 1000 and 65536.
+    # The source box is its initial box (half the T-cover), on the coarse grid: still several blocks of
+    # 1000 and 8192.
     small = dataclasses.replace(system_spec(cases.load("linear").source), states=cases.Box([-0.5], [0.5]))
-    paths = build_linear(tmp_path, ignore_q=True, source=small)
+    paths = build_linear(tmp_path, ignore_q=True, source=small, grid=COARSE)
     reports = []
-    for chunk, workers in ((1000, 1), (65536, 1), (1000, 2), (65536, 2)):
+    for chunk, workers in ((1000, 1), (8192, 1), (1000, 2), (8192, 2)):
         loaded = load(*paths)
         out = run(loaded, Options(workers=workers, chunk_size=chunk, fail_fast=False, parallel_min_seconds=0.0))
         assert out.backend["workers"] == workers  # several blocks: two workers really share them
@@ -351,7 +368,8 @@ def _nan_case(tmp_path, where: str, region: str):
 
     pair = cases.load(f"{case}:make")
     z, k = reference_networks()
-    return write_certificate(tmp_path / "cert", pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02))
+    # The coarse grid (0.04): p = 0.30 is a cell centre and a witness there.
+    return write_certificate(tmp_path / "cert", pair, z, k, epsilon=0.1, grid=Grid(0.04, 0.04, 0.04, witness_step=0.04))
 
 
 @pytest.mark.parametrize("where", ["step_fn", "output_fn"])
@@ -359,7 +377,7 @@ def test_nan_from_the_case_fails_instead_of_passing(tmp_path, where):
     """A case whose dynamics (or output map) return NaN at one cell centre (too thin for the audit to
     sample): comparisons with NaN must fail (a NaN margin is not a passing margin), and cells whose
     outputs are NaN stay in the cover and fail."""
-    paths = _nan_case(tmp_path, where, "abs(p - 0.31) < 1e-6")
+    paths = _nan_case(tmp_path, where, "abs(p - 0.30) < 1e-6")
     out = run(load(*paths), Options(workers=1, audit_samples=200, fail_fast=False))
     # a witness at p = 0.31 has a NaN output too: C2 meets it as well
     assert failing(out) == (["C3"] if where == "step_fn" else ["C2", "C3"])

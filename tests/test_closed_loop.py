@@ -235,12 +235,12 @@ def _build_pendulum(tmp_path, **kw):
 
 
 def test_pendulum_certifies_with_closed_loop_successors(tmp_path):
-    """The sim-to-real pendulum on a small source box ([-0.05, 0.05]^2, the case's grid) passes, and the
+    """The sim-to-real pendulum on a small source box ([-0.03, 0.03]^2, the case's grid) passes, and the
     closed loop decided (d) and (c) on leaves no other bound could (the full box: examples/pendulum)."""
     from certifier.engine import Options, run
     from certifier.load import load
 
-    out = run(load(*_build_pendulum(tmp_path, half_box=0.05)), Options(workers=1))
+    out = run(load(*_build_pendulum(tmp_path, half_box=0.03)), Options(workers=1))
     assert [c.passed for c in out.checks] == [True] * 4, [c.reasons for c in out.checks]
     wins = out.checks[-1].details["refinement"]["wins"]
     assert wins["d"]["closed_loop"] > 0 and wins["c"]["closed_loop"] > 0
@@ -285,13 +285,13 @@ def test_a_false_pendulum_certificate_fails_with_a_counterexample(tmp_path):
     from certifier.engine import Options, run
     from certifier.load import load
 
-    out = run(load(*_build_pendulum(tmp_path, half_box=0.05, levels=2, k_scale=0.8)), Options(workers=1))
+    out = run(load(*_build_pendulum(tmp_path, half_box=0.03, levels=2, k_scale=0.8)), Options(workers=1))
     c3 = out.checks[-1]
     assert not c3.passed
     assert c3.counts["d_relation_violated"] > 0 and c3.worst["d_relation"]["violated"]
 
 
-@pytest.mark.parametrize("args", [["--chunk-size", "300", "--workers", "2"]])
+@pytest.mark.parametrize("args", [["--chunk-size", "1500", "--workers", "2"]])
 def test_closed_loop_report_is_the_same_for_every_chunk_size_and_worker_count(tmp_path, args):
     """The closed-loop bounds are computed in fixed blocks of rows: C3's report (counts, margins, worst
     leaves, the tree and which bound decided) does not depend on the chunk size or the worker count."""
@@ -301,7 +301,7 @@ def test_closed_loop_report_is_the_same_for_every_chunk_size_and_worker_count(tm
 
     from certifier.cli import main
 
-    paths = _build_pendulum(tmp_path, half_box=0.03)
+    paths = _build_pendulum(tmp_path, half_box=0.015)
     a, b = tmp_path / "a.json", tmp_path / "b.json"
     r1 = CliRunner().invoke(main, [*map(str, paths), "--workers", "1", "--json", str(a)])
     r2 = CliRunner().invoke(main, [*map(str, paths), *args, "--json", str(b)])

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from conftest import build_linear
+from conftest import COARSE, build_linear
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -39,7 +39,7 @@ def paths(obj, prefix=()):
 @pytest.fixture(scope="module")
 def cert(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fuzz")
-    return build_linear(folder)
+    return build_linear(folder, grid=COARSE)
 
 
 def outcome_is_clean(res, report: Path) -> None:

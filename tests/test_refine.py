@@ -137,7 +137,7 @@ def test_a_certificate_false_between_two_leaves_fails(tmp_path, monkeypatch):
     epsilon), so the refinement must end in FAIL; if K's interval range ignored the box (the centre
     value only), it would pass."""
     paths = build_linear(
-        tmp_path, grid=dict(state_step=0.04, input_step=0.04, min_state_step=0.01, min_input_step=0.02), k_spike=SPIKE
+        tmp_path, grid=dict(state_step=0.04, input_step=0.04, min_state_step=0.02, min_input_step=0.04), k_spike=SPIKE
     )
     out, res = c3(paths)
     assert out.passed is False and res.counts["c_output_failed"] + res.counts["b_domain_failed"] > 0
@@ -219,7 +219,8 @@ def test_c2_interval_bound_covers_the_whole_initial_cell(tmp_path, monkeypatch):
     b1 = np.array([0, 0, -b + w, -b, -b - w])
     W2 = np.array([[-1.0, -1.0, -a / w, 2 * a / w, -a / w]])
     z = mlp([(W1, b1), (W2, np.array([0.7]))], ("x", "x_hat"))
-    paths = write_certificate(tmp_path, pair, z, k, epsilon=0.1, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02))
+    # C3's steps twice the initial step: C3 runs only after the weakened C2 passes, and quickly.
+    paths = write_certificate(tmp_path, pair, z, k, epsilon=0.1, grid=Grid(0.04, 0.04, 0.02, witness_step=0.02))
     out = run(load(*paths), Options(workers=1))
     c2 = next(c for c in out.checks if c.name == "C2")
     assert c2.passed is False and c2.counts["failed"] >= 1

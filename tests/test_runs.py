@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from conftest import build_linear
+from conftest import COARSE, build_linear
 
 from certifier.cli import main
 from formats.errors import ExitCode
@@ -63,16 +63,16 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.slow
 def test_an_interrupted_run_resumes_to_the_same_report(tmp_path):
-    model, manifest = build_linear(tmp_path)
+    model, manifest = build_linear(tmp_path, grid=COARSE)
     whole = tmp_path / "whole.json"
     assert (
         CliRunner()
-        .invoke(main, [str(model), str(manifest), "--workers", "1", "--chunk-size", "500", "--json", str(whole)])
+        .invoke(main, [str(model), str(manifest), "--workers", "1", "--chunk-size", "250", "--json", str(whole)])
         .exit_code
         == 0
     )
     ckpt, report = tmp_path / "run.ckpt", tmp_path / "r.json"
-    args = (model, manifest, "--workers", "1", "--chunk-size", "500", "--checkpoint", ckpt, "--json", report)
+    args = (model, manifest, "--workers", "1", "--chunk-size", "250", "--checkpoint", ckpt, "--json", report)
     proc = nsr_certify(*args)
     wait_for(lambda: ckpt.exists() and len(ckpt.read_text().splitlines()) >= 4)
     proc.send_signal(signal.SIGINT)
@@ -174,8 +174,9 @@ def test_a_key_given_twice_is_refused(tmp_path):
 
 def test_a_forged_checkpoint_line_is_not_believed(tmp_path):
     """A resumed PASS relies on the checkpoint's lines: one edited to clear its failures does not
-    verify (HMAC under this user's key), so its block is computed again and the verdict stays FAIL."""
-    model, manifest = build_linear(tmp_path, k_gain=0.6)
+    verify (HMAC under this user's key), so its block is computed again and the verdict stays FAIL.
+    A coarser grid than the example's keeps it quick (40 checkpointed blocks instead of 478)."""
+    model, manifest = build_linear(tmp_path, k_gain=0.6, grid=COARSE)
     ckpt, report = tmp_path / "run.ckpt", tmp_path / "r.json"
     args = [
         str(model),

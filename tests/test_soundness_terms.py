@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import build_linear
+from conftest import COARSE, build_linear
 
 import certifier.margins as M
 from certifier.engine import Options, run
@@ -165,12 +165,13 @@ ADAPTIVE = {
     ),
     "(d) Lipschitz radius": ("leaf_successor_z_radius", lambda p, a, b: 0.0 * a, D_ONLY),
     "(d) interval box B(y, rho + c(y)) x B(yh, rho_hat + c(yh))": ("successor_box", _point_box, D_ONLY),
-    "delta": ("delta", lambda p: 0.0, dict(delta=0.04)),
-    "K's float32 deployment bound": ("k_rounding", lambda p: 0.0, dict(k_offset=2.0**20)),
+    # These three fail and pass alike on the coarse grid (COARSE: a quarter of the pairs).
+    "delta": ("delta", lambda p: 0.0, dict(delta=0.04, grid=COARSE)),
+    "K's float32 deployment bound": ("k_rounding", lambda p: 0.0, dict(k_offset=2.0**20, grid=COARSE)),
     "K's float32 bound on its interval range": (
         "leaf_kappa_interval",
         lambda p, k, lo, hi: np.max(np.maximum(hi - k, k - lo), axis=1),
-        dict(k_offset=2.0**20),
+        dict(k_offset=2.0**20, grid=COARSE),
     ),
     "z's float64 evaluation bound": ("z_rounding", lambda p: 0.0, dict(z_offset=2.0**44)),
     # Children whose centre is outside eps but which meet T: the real window keeps them (and they fail
@@ -209,6 +210,10 @@ def test_the_proven_planted_certificates_are_planted_ones():
     assert PROVEN < set(CASES)
 
 
+# Planted certificates that are false on the coarse grid too: run there (a quarter of the pairs).
+QUICKER_WITH_REFINEMENT = {"K's float32 deployment bound": COARSE}
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("term", list(CASES))
 def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path, term):
@@ -217,6 +222,8 @@ def test_uniform_planted_bugs_still_fail_with_refinement_unless_true(tmp_path, t
     interval, linear and closed-loop bounds prove (``PROVEN``) are true (dense sampling in
     ``test_true_planted...``). Slow tier: the full default level on every planted certificate."""
     _fn, _weak, planted, check = CASES[term]
+    if term in QUICKER_WITH_REFINEMENT:
+        planted = {**planted, "grid": QUICKER_WITH_REFINEMENT[term]}
     paths = build_linear(tmp_path, **(_narrow_boxes() if planted == "narrow" else planted))
     assert status(paths, check, refine=True, bounds="closed-loop")[1] is (term in PROVEN)
 
@@ -260,8 +267,10 @@ def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypa
     f.write_text(OFFSET_CASE)
     pair = cases.load(f"{f}:make")
     z, k = reference_networks()
-    # The source box is its initial box (half the T-cover): the margins depend on the steps, not the box.
-    small = dataclasses.replace(system_spec(pair.source), states=cases.Box([-0.5], [0.5]))
+    # The source box is its initial box, [-0.1, 0.1] (a small T-cover, so a quick run): the margins
+    # depend on the steps, not the box.
+    box = cases.Box([-0.1], [0.1])
+    small = dataclasses.replace(system_spec(pair.source), states=box, initial=box)
     paths = write_certificate(
         tmp_path / "c", pair, z, k, epsilon=0.0505, grid=Grid(0.02, 0.02, 0.02, witness_step=0.02), source=small
     )

@@ -190,8 +190,10 @@ def test_paper_preset_has_the_papers_architectures_and_exports_exactly():
 
 
 def test_same_seed_same_model():
-    """--seed makes a run reproducible: the same exported weights, bit for bit."""
-    cfg = load_config("linear", None, "default", {"max_rounds": 1, "round_every": 30})
+    """--seed makes a run reproducible: the same exported weights, bit for bit. (Coarse steps: the
+    round's in-process check is not what is compared, and a coarse one is quick.)"""
+    quick = {"max_rounds": 1, "round_every": 30, "state_step": 0.05, "input_step": 0.05, "initial_step": 0.05}
+    cfg = load_config("linear", None, "default", quick)
     pair = cases.load("linear")
     a, b = train(cfg, pair), train(cfg, pair)
     for la, lb in zip(
@@ -200,7 +202,7 @@ def test_same_seed_same_model():
     ):
         np.testing.assert_array_equal(la.W, lb.W)
         np.testing.assert_array_equal(la.b, lb.b)
-    c = train(load_config("linear", None, "default", {"max_rounds": 1, "round_every": 30, "seed": 1}), pair)
+    c = train(load_config("linear", None, "default", {**quick, "seed": 1}), pair)
     assert not np.array_equal(a.k.export().affine_layers()[0].W, c.k.export().affine_layers()[0].W)
 
 
