@@ -111,9 +111,10 @@ def problem_for(payload: Payload) -> Problem:
     return _CACHE[payload.key]
 
 
-def _run_block(payload: Payload, args: tuple[int, int, int]) -> StepResult:
-    start, stop, chunk = args
-    return c3_block(problem_for(payload), start, stop, chunk)
+def _run_block(payload: Payload, args: tuple[int, ...]) -> StepResult:
+    """``(start, stop, chunk)``, or with a fourth item the failing rows to collect (the trainer's rounds)."""
+    start, stop, chunk, *collect = args
+    return c3_block(problem_for(payload), start, stop, chunk, *collect)
 
 
 _POOL: dict = {}
@@ -146,8 +147,11 @@ def _stop(ex: ProcessPoolExecutor) -> None:
 
 
 def local_pool(
-    payload: Payload, tasks: dict[int, tuple[int, int, int]], workers: int
+    payload: Payload, tasks: dict[int, tuple[int, ...]], workers: int, deadline: float | None = None
 ) -> Iterator[tuple[int, StepResult]]:
+    """Each task's result as it completes, on ``workers`` spawned processes. With a ``deadline``
+    (``time.perf_counter()`` seconds) the workers are stopped there and the iteration ends early: the
+    caller sees fewer results than tasks (nsr-train's budget; nsr-certify never passes one)."""
     pending = dict(tasks)
     saved = {k: os.environ.get(k) for k in THREAD_VARS}
     os.environ.update({k: "1" for k in THREAD_VARS})  # one BLAS thread per worker: no oversubscription
@@ -166,7 +170,11 @@ def local_pool(
                             break
                     if not running:
                         break
-                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    timeout = None if deadline is None else max(0.0, deadline - time.perf_counter())
+                    done, _ = wait(running, timeout=timeout, return_when=FIRST_COMPLETED)
+                    if not done:  # the deadline passed with blocks still running
+                        _stop(ex)
+                        return
                     for fut in done:
                         i = running.pop(fut)
                         res = fut.result()  # BrokenProcessPool when a worker died

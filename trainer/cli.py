@@ -103,6 +103,14 @@ def _default(key: str, text: str) -> str:
 )
 @click.option("--max-rounds", type=int, default=None, help=_default("max_rounds", "Certification rounds at most."))
 @click.option(
+    "--workers",
+    type=click.IntRange(min=0),
+    default=None,
+    help=_default(
+        "workers", "Processes for the in-process rounds' blocks, as nsr-certify's --workers (0: every core)."
+    ),
+)
+@click.option(
     "--device",
     type=click.Choice(["auto", "cpu", "cuda"]),
     default=None,
@@ -137,6 +145,7 @@ def main(
     init,
     max_minutes,
     max_rounds,
+    workers,
     device,
     threads,
     resume,
@@ -162,6 +171,7 @@ def main(
         init=init,
         max_minutes=max_minutes,
         max_rounds=max_rounds,
+        workers=workers,
         device=device,
     )
 

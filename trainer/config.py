@@ -56,6 +56,9 @@ class TrainConfig:
     round_every: int = 400  # iterations between certification rounds
     counterexamples: int = 20000  # kept at most
     chunk_size: int = 16384
+    # In-process rounds: a round whose blocks would take more than a few seconds runs them on this many
+    # worker processes, as nsr-certify does (0: every core).
+    workers: int = 0
     device: str = "auto"  # auto: CUDA when present, never required
 
     def to_json(self) -> dict:

@@ -15,15 +15,20 @@ from formats.manifest import Grid
 from trainer.train import Trainer
 
 
-def export(tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float) -> tuple[Path, Path]:
+def export(
+    tr: Trainer, pair: Pair, out_dir: str | Path, minutes: float, weights: tuple | None = None
+) -> tuple[Path, Path]:
+    """The trainer's current networks as a certificate. ``weights``: the split weights to write (a
+    round's own, when a round exports its networks for its worker pool); by default the best round's."""
     cfg = tr.cfg
     z, k = tr.exported()
     zb, kb = lipschitz_bounds(z), lipschitz_bounds(k)
     final = tr.problem.with_networks(z, k, zb.used, kb.used)
     rounding = final.rounding
     last = tr.history[tr.best[3]] if tr.best else None
-    weights = None
-    if final.refine is not None:  # the best round's (the tree it checked), else measured here
+    if final.refine is None:
+        weights = None
+    elif weights is None:  # the best round's (the tree it checked), else measured here
         weights = last.weights if last is not None and last.weights is not None else tuple(split_weights(final))
     return write_certificate(
         out_dir,

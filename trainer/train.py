@@ -26,8 +26,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import io
+import os
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +39,7 @@ import torch
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, c3_block, check_c2
+from certifier.engine import block_cells
 from certifier.refine import split_weights
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
@@ -46,7 +49,7 @@ from trainer.nets import Net, PolytopeZ
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
-ROUND_ROOT_CELLS = 8  # adaptive rounds: root cells per block (a root is a whole tree: the budget cuts between blocks)
+POOL_MIN_SECONDS = 10.0  # a round's remaining blocks go to a worker pool when they would take longer
 
 
 @dataclass
@@ -151,8 +154,8 @@ class Trainer:
             raise SettingError("the T-cover is empty: no cell meets T (check epsilon and the boxes)")
         self.ugrid = self.problem.ugrid
         self.uc = self.problem.ucentres
-        # Adaptive roots cost a tree each: small blocks, so that the budget can cut a round between them.
-        all_blocks = self.tcover.blocks(cfg.chunk_size if self.problem.refine is None else ROUND_ROOT_CELLS)
+        # nsr-certify's blocks (block_cells): the same work per block, so a round runs as fast as it does.
+        all_blocks = self.tcover.blocks(block_cells(self.problem, cfg.chunk_size))
         per_block = max(1, self.tcover.candidates // max(len(all_blocks), 1)) * len(self.uc)
         limit = max(1, MAX_ROUND_PAIRS // per_block)
         self.round_blocks = (
@@ -332,28 +335,26 @@ class Trainer:
         zb_used, kb_used = p.Lz, p.LK
         self.k_rounding = p.k_error  # what the deployed float32 K may differ by: the losses aim past it
         c2 = check_c2(p, cfg.chunk_size)
-        failed, pairs, fails, done = 0, 0, [], 0
+        failed, pairs, done = 0, 0, 0
         sub = {"b_domain": 0, "c_output": 0, "d_relation": 0}
         last_say = time.perf_counter()
-        order = self.rng.permutation(len(self.round_blocks))
-        for bi in order:
-            if time.perf_counter() > deadline:
-                break
-            a, b = self.round_blocks[bi]
-            res = c3_block(p, a, b, cfg.chunk_size, collect=collect)  # adaptive when the config asks
+        tasks = self._round_tasks(self.rng.permutation(len(self.round_blocks)))
+        fails_of: dict[int, list] = {}  # by block: the round's data do not depend on which worker ran first
+        for i, res in self._round_blocks(p, weights, tasks, collect, deadline):
             failed += res.failed_pairs
             pairs += res.pairs - res.exempt
-            fails.extend(res.failures)
+            fails_of[i] = res.failures
             for name in sub:
                 sub[name] += res.tally(name).failed
             done += 1
             if progress is not None and time.perf_counter() - last_say > 30:
                 last_say = time.perf_counter()
                 progress(
-                    f"  checking: {done:,} of {len(order):,} blocks, {failed:,} of {pairs:,} pairs fail so far, "
+                    f"  checking: {done:,} of {len(tasks):,} blocks, {failed:,} of {pairs:,} pairs fail so far, "
                     f"{time.perf_counter() - t0:.0f} s"
                 )
-        complete = done == len(order)
+        complete = done == len(tasks)
+        fails = [f for i in sorted(fails_of) for f in fails_of[i]]
         F = np.concatenate(fails) if fails else np.zeros((0, t.n + s.n + s.m))
         if len(F) > collect:
             F = F[self.rng.choice(len(F), collect, replace=False)]
@@ -379,6 +380,51 @@ class Trainer:
         if self.best is None or rr.score < self.best[0]:
             self.best = (rr.score, copy.deepcopy(self.z), copy.deepcopy(self.k), len(self.history) - 1)
         return rr
+
+    def _round_tasks(self, order: np.ndarray) -> list[tuple[int, int]]:
+        """The round's blocks in ``order``, the first split into a probe (one root cell, or 1/16 of a
+        uniform block) and the rest: the probe is timed in this process before anything is committed
+        (a round adds up its blocks order-free, so how they are cut does not change its result)."""
+        blocks = [self.round_blocks[i] for i in order]
+        if not blocks:
+            return []
+        a, b = blocks[0]
+        probe = 1 if self.problem.refine is not None else max(1, (b - a) // 16)
+        head = [(a, a + probe), (a + probe, b)] if a + probe < b else [(a, b)]
+        return head + blocks[1:]
+
+    def _round_blocks(
+        self, p: Problem, weights: tuple | None, tasks: list[tuple[int, int]], collect: int, deadline: float
+    ) -> Iterator:
+        """``(position, result)`` of the round's ``tasks`` until ``deadline``, in the order they finish.
+        The probe (the first task) runs here and is timed; when the rest would take longer than
+        POOL_MIN_SECONDS, the networks are exported as a certificate and the rest run on nsr-certify's
+        worker pool (``workers``; one on a one-core machine), which rebuilds the problem from those files
+        (the certificate nsr-certify will check) and is stopped at the deadline; else they run here."""
+        cfg = self.cfg
+        if not tasks or time.perf_counter() > deadline:
+            return
+        t0 = time.perf_counter()
+        yield 0, c3_block(p, *tasks[0], cfg.chunk_size, collect=collect)  # adaptive when the config asks
+        per_cell = (time.perf_counter() - t0) / max(tasks[0][1] - tasks[0][0], 1)
+        rest = tasks[1:]
+        if per_cell * sum(b - a for a, b in rest) < POOL_MIN_SECONDS:
+            for i, (a, b) in enumerate(rest, 1):
+                if time.perf_counter() > deadline:
+                    return
+                yield i, c3_block(p, a, b, cfg.chunk_size, collect=collect)
+            return
+        from certifier.backends import local_pool
+        from certifier.engine import payload_of
+        from certifier.load import load
+        from trainer.export import export
+
+        workers = max(1, min(cfg.workers or os.cpu_count() or 1, len(rest)))
+        with tempfile.TemporaryDirectory(prefix="nsr-round-") as folder:
+            model, manifest = export(self, self.pair, folder, 0.0, weights=weights)
+            payload = payload_of(load(model, manifest), p)
+            jobs = {i: (a, b, cfg.chunk_size, collect) for i, (a, b) in enumerate(rest, 1)}
+            yield from local_pool(payload, jobs, workers, deadline=deadline)
 
     def restore_best(self) -> RoundResult | None:
         """The best round's networks (a copy: restarts may have changed the architecture)."""
