@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import multiprocessing as mp
 import os
 import signal
@@ -170,7 +171,9 @@ def local_pool(
                             break
                     if not running:
                         break
-                    timeout = None if deadline is None else max(0.0, deadline - time.perf_counter())
+                    timeout = (
+                        None if deadline is None or deadline == math.inf else max(0.0, deadline - time.perf_counter())
+                    )
                     done, _ = wait(running, timeout=timeout, return_when=FIRST_COMPLETED)
                     if not done:  # the deadline passed with blocks still running
                         _stop(ex)

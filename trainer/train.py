@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, c3_block, check_c2
@@ -328,10 +329,8 @@ class Trainer:
         (perf_counter seconds): a cut round is incomplete and never a pass."""
         t0 = time.perf_counter()
         cfg, t, s = self.cfg, self.t, self.s
-        slack = t.lipschitz.h * t.lipschitz.x * self.r + s.lipschitz.h * (
-            s.lipschitz.x * self.r + s.lipschitz.u * self.rho_j
-        )
         p, weights = self.round_problem()
+        slack = self.output_slack(p)
         zb_used, kb_used = p.Lz, p.LK
         self.k_rounding = p.k_error  # what the deployed float32 K may differ by: the losses aim past it
         c2 = check_c2(p, cfg.chunk_size)
@@ -380,6 +379,17 @@ class Trainer:
         if self.best is None or rr.score < self.best[0]:
             self.best = (rr.score, copy.deepcopy(self.z), copy.deepcopy(self.k), len(self.history) - 1)
         return rr
+
+    def output_slack(self, p: Problem) -> float:
+        """C0's output slack, as check_c0 computes it: of the root cells on a uniform grid, of the finest
+        leaves the refinement allows with adaptive cells (a root cell too wide is split, not a failure)."""
+        t, s = self.t, self.s
+        rx = rxh = self.r
+        rho = self.rho_j
+        if p.refine is not None:
+            fine = p.refine.finest_half_widths()
+            rx, rxh, rho = float(fine[: t.n].max()), float(fine[t.n : t.n + s.n].max()), float(fine[t.n + s.n :].max())
+        return M.output_slack(t.lipschitz, s.lipschitz, rx, rho, rxh)
 
     def _round_tasks(self, order: np.ndarray) -> list[tuple[int, int]]:
         """The round's blocks in ``order``, the first split into a probe (one root cell, or 1/16 of a
@@ -511,7 +521,8 @@ def initial_guess(cfg: TrainConfig, target: System, source: System, restart: int
 
 ADVICE = {
     "c2": "C2 (initial cells related to a witness): shrink initial_step, or the source box (source_box)",
-    "slack": "the grid's slack L_h L_x r + ... is at least epsilon: shrink state_step or input_step",
+    "slack": "C0's output slack L_h L_x r + ... of the smallest cells is at least epsilon: shrink state_step "
+    "and input_step (or min_state_step and min_input_step with adaptive cells)",
     "b_domain": "C3 (b) successors inside X: widen the target's box in the case, or shrink min_state_step",
     "c_output": "C3 (c) outputs within epsilon: shrink min_state_step / min_input_step, or raise epsilon",
     "d_relation": "C3 (d) successors related: shrink min_state_step / min_input_step, or the source box",
