@@ -392,16 +392,15 @@ class Trainer:
         return M.output_slack(t.lipschitz, s.lipschitz, rx, rho, rxh)
 
     def _round_tasks(self, order: np.ndarray) -> list[tuple[int, int]]:
-        """The round's blocks in ``order``, the first split into a probe (one root cell, or 1/16 of a
-        uniform block) and the rest: the probe is timed in this process before anything is committed
-        (a round adds up its blocks order-free, so how they are cut does not change its result)."""
+        """The round's blocks in ``order``; with adaptive cells the first is split into a probe (one root
+        cell, a whole tree) and the rest, so the probe timed in this process commits little of the budget
+        (a round adds up its blocks order-free, so how they are cut does not change its verdict). A
+        uniform block's cost is bounded by its rows: it is its own probe."""
         blocks = [self.round_blocks[i] for i in order]
-        if not blocks:
-            return []
+        if not blocks or self.problem.refine is None:
+            return blocks
         a, b = blocks[0]
-        probe = 1 if self.problem.refine is not None else max(1, (b - a) // 16)
-        head = [(a, a + probe), (a + probe, b)] if a + probe < b else [(a, b)]
-        return head + blocks[1:]
+        return ([(a, a + 1), (a + 1, b)] if a + 1 < b else [(a, b)]) + blocks[1:]
 
     def _round_blocks(
         self, p: Problem, weights: tuple | None, tasks: list[tuple[int, int]], collect: int, deadline: float
