@@ -77,6 +77,17 @@ class Terminated(BaseException):
     """Raised in the main process on SIGTERM, so that workers are stopped and the exit code is 143."""
 
 
+_STOP: list[type[BaseException]] = []  # the signal that asked the work to stop, as its exception
+
+
+def raise_if_stopped() -> None:
+    """Raise the stop a signal asked for, if one did. The handlers raise it at once too, but Python drops
+    an exception raised while a ``__del__`` or weakref callback runs ("Exception ignored in ..."): long
+    loops call this between their steps, so a Ctrl-C is never lost that way."""
+    if _STOP:
+        raise _STOP[0]()
+
+
 def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseException], ...] = ()) -> int:
     """Run a CLI body and map failures to one line and a distinct exit code.
 
@@ -88,10 +99,12 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
 
     def _terminate(signum, frame):
         _stopping()
+        _STOP.append(Terminated)
         raise Terminated()
 
     def _interrupt(signum, frame):
         _stopping()
+        _STOP.append(KeyboardInterrupt)
         raise KeyboardInterrupt()
 
     def _stopping():  # the first signal stops the work; a second (Ctrl-C also forwarded by the
@@ -104,6 +117,7 @@ def guarded(tool: str, console, debug: bool, fn, usage_errors: tuple[type[BaseEx
             previous[signal.SIGINT] = signal.signal(signal.SIGINT, _interrupt)
     except ValueError:  # not the main thread (a test runner): leave the signals alone
         previous = {}
+    _STOP.clear()
     try:
         return ExitCode(fn())
     except FormatError as exc:

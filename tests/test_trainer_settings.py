@@ -163,7 +163,8 @@ def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
 
 
 def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    # unbuffered: the signal comes right after round 1's line, not when a pipe buffer fills rounds later
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -189,7 +190,11 @@ def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
         if line.startswith("round 1:"):
             proc.send_signal(signal.SIGINT)
             break
-    rest, _ = proc.communicate(timeout=60)
+    try:
+        rest, _ = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired as exc:
+        proc.kill()
+        raise AssertionError("nsr-train went on after SIGINT:\n" + "".join(lines) + (exc.output or "")) from None
     out = "".join(lines) + rest
     assert proc.returncode == 130, out
     assert "interrupted" in out
@@ -267,3 +272,20 @@ def test_advice_names_the_failing_check_and_the_setting():
 
 # The issue-18 pairs end to end (nsr-train CASE --out D, then nsr-certify) take 20-30 minutes each on 2 cores:
 # a benchmark, not a test: python benchmarks/train_pairs.py pendulum (docs/reproduction.md section 8).
+
+
+def test_a_stop_whose_exception_was_lost_still_stops_the_run(tmp_path):
+    """Python drops an exception a signal handler raises while a __del__ or weakref callback runs. The
+    handler also records the stop (formats.errors), and the training and round loops raise it between
+    their steps: a Ctrl-C lost that way still ends the run with the best attempt kept."""
+    import formats.errors as E
+    from trainer.train import train
+
+    cfg = load_config("linear", None, "default", {"max_rounds": 3, "round_every": 5, "init": "random"})
+    E._STOP[:] = [KeyboardInterrupt]  # as if the handler ran and its exception was dropped
+    try:
+        t = time.perf_counter()
+        tr = train(cfg, cases.load("linear"))
+    finally:
+        E._STOP.clear()
+    assert tr.interrupted and not tr.history and time.perf_counter() - t < 30

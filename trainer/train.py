@@ -42,6 +42,7 @@ from certifier.bounds import lipschitz_bounds
 from certifier.checks import Problem, c3_block, check_c2
 from certifier.engine import block_cells
 from certifier.refine import split_weights
+from formats.errors import raise_if_stopped
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
@@ -288,6 +289,7 @@ class Trainer:
     def train_steps(self, count: int, deadline: float = float("inf")) -> dict[str, float]:
         last = {}
         for _ in range(count):
+            raise_if_stopped()
             if time.perf_counter() > deadline:
                 break
             phase_v = (self.iteration // self.cfg.period) % 2 == 1
@@ -419,6 +421,7 @@ class Trainer:
         rest = tasks[1:]
         if per_cell * sum(b - a for a, b in rest) < POOL_MIN_SECONDS:
             for i, (a, b) in enumerate(rest, 1):
+                raise_if_stopped()
                 if time.perf_counter() > deadline:
                     return
                 yield i, c3_block(p, a, b, cfg.chunk_size, collect=collect)
@@ -433,7 +436,9 @@ class Trainer:
             model, manifest = export(self, self.pair, folder, 0.0, weights=weights)
             payload = payload_of(load(model, manifest), p)
             jobs = {i: (a, b, cfg.chunk_size, collect) for i, (a, b) in enumerate(rest, 1)}
-            yield from local_pool(payload, jobs, workers, deadline=deadline)
+            for item in local_pool(payload, jobs, workers, deadline=deadline):
+                raise_if_stopped()
+                yield item
 
     def restore_best(self) -> RoundResult | None:
         """The best round's networks (a copy: restarts may have changed the architecture)."""
@@ -602,6 +607,7 @@ def train(
             # A guess is checked as it is before any step (it may certify already).
             last = {"phase": "guess"} if first else tr.train_steps(cfg.round_every, work_until)
             first = False
+            raise_if_stopped()
             rr = tr.certify_round(deadline=work_until, progress=say)
             rounds += 1
             if checkpoint is not None:
