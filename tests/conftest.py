@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 
@@ -27,3 +28,15 @@ def build_linear(tmp_path, **bugs):
     from build_linear import build
 
     return build(tmp_path, **bugs)
+
+
+@pytest.fixture(autouse=True)
+def _signal_handlers_restored():
+    """Each test leaves SIGINT and SIGTERM as it found them: a test that stops a run in-process (the
+    first signal makes the CLI ignore further ones) must not leave later tests' subprocesses deaf to
+    Ctrl-C (they inherit an ignored signal)."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in saved.items():
+        if signal.getsignal(s) is not handler and handler is not None:
+            signal.signal(s, handler)

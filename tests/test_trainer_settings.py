@@ -183,6 +183,8 @@ def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
         text=True,
         env=env,
         cwd=ROOT,
+        # as from a terminal: SIGINT handled (a process that inherits it ignored keeps ignoring it)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     lines = []
     for line in proc.stdout:
@@ -194,7 +196,8 @@ def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
         rest, _ = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired as exc:
         proc.kill()
-        raise AssertionError("nsr-train went on after SIGINT:\n" + "".join(lines) + (exc.output or "")) from None
+        more = exc.output.decode(errors="replace") if isinstance(exc.output, bytes) else exc.output or ""
+        raise AssertionError("nsr-train went on after SIGINT:\n" + "".join(lines) + more) from None
     out = "".join(lines) + rest
     assert proc.returncode == 130, out
     assert "interrupted" in out
