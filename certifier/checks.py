@@ -181,6 +181,12 @@ def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
 # --------------------------------------------------------------------------------------------- C0
 
 
+def finest_radii(refine: Refinement, n: int, nh: int) -> tuple[float, float, float]:
+    """(r_x, r_xh, rho) of the finest leaves a refinement allows: the radii C0's output slack is of."""
+    fine = refine.finest_half_widths()
+    return float(fine[:n].max()), float(fine[n : n + nh].max()), float(fine[n + nh :].max())
+
+
 def check_c0(loaded: Loaded, refine: bool = False) -> tuple[CheckResult, Bounds, Bounds]:
     """Recompute L_z and L_K; check the output slack of the smallest cells (with refinement: the finest
     leaves the manifest allows, per subsystem)."""
@@ -190,8 +196,7 @@ def check_c0(loaded: Loaded, refine: bool = False) -> tuple[CheckResult, Bounds,
     rx = rxh = r
     if refine:
         n, nh = m.target.states.dim, m.source.states.dim
-        fine = Refinement.of(loaded.grids.state, loaded.grids.inputs, n, nh, m.grid).finest_half_widths()
-        rx, rxh, rho = float(fine[:n].max()), float(fine[n : n + nh].max()), float(fine[n + nh :].max())
+        rx, rxh, rho = finest_radii(Refinement.of(loaded.grids.state, loaded.grids.inputs, n, nh, m.grid), n, nh)
         r = max(rx, rxh)
     slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, rx, rho, rxh)
     res = CheckResult("C0", "static: network bounds and output slack", True)

@@ -39,7 +39,7 @@ import torch
 import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
-from certifier.checks import Problem, c3_block, check_c2
+from certifier.checks import Problem, c3_block, check_c2, finest_radii
 from certifier.engine import block_cells
 from certifier.refine import split_weights
 from formats.errors import raise_if_stopped
@@ -389,8 +389,7 @@ class Trainer:
         rx = rxh = self.r
         rho = self.rho_j
         if p.refine is not None:
-            fine = p.refine.finest_half_widths()
-            rx, rxh, rho = float(fine[: t.n].max()), float(fine[t.n : t.n + s.n].max()), float(fine[t.n + s.n :].max())
+            rx, rxh, rho = finest_radii(p.refine, t.n, s.n)
         return M.output_slack(t.lipschitz, s.lipschitz, rx, rho, rxh)
 
     def _round_tasks(self, order: np.ndarray) -> list[tuple[int, int]]:
