@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -85,3 +86,50 @@ def test_a_round_on_the_worker_pool_is_the_round_in_process(tmp_path, monkeypatc
     np.testing.assert_array_equal(a.failures, b.failures)
     assert a.c3_failed > 0  # an untrained demo: the comparison is not of two empty rounds
     assert json.dumps(dataclasses.asdict(a)["sub_failed"]) == json.dumps(dataclasses.asdict(b)["sub_failed"])
+
+
+PAIR_A = str(Path(__file__).resolve().parents[1] / "examples" / "pair_a.py")
+
+
+def test_c2_failing_on_its_cells_width_gets_finer_initial_cells_and_the_export_carries_them(tmp_path):
+    """Pair A's guess: all 100 initial cells at its initial step 0.05 fail C2 for the cell's width (every
+    centre has a related witness). The trainer halves the initial step, keeps the witnesses, says so,
+    and the exported certificate's C2 (as nsr-certify builds it from the files) passes."""
+    from certifier.checks import check_c2
+    from certifier.engine import build_problem
+
+    tr = _trainer(PAIR_A, {})
+    p, weights = tr.round_problem()
+    c2 = check_c2(p, tr.cfg.chunk_size)
+    assert not c2.passed and c2.counts["failed"] == 100 and c2.counts["violated"] == 0
+    said: list[str] = []
+    tr.round_blocks = []  # C3 left out: this is about C2, which a round checks first
+    rr = tr.certify_round(progress=said.append)
+    assert rr.c2_failed == 0
+    assert tr.cfg.initial_step == 0.025 and tr.cfg.witness_step == 0.05
+    assert tr.cfg.sources["initial_step"] == "trainer" and len(tr.s0c) == 400 and tr.r0 == pytest.approx(0.0125)
+    assert len(said) == 1 and "initial_step 0.025 passes" in said[0]
+    q, _ = tr.round_problem()
+    res = check_c2(q, tr.cfg.chunk_size)  # the next round's problem has the finer cells
+    assert res.passed and res.counts["initial_cells"] == 400 and res.counts["witnesses"] == 100
+    model, manifest = export(tr, tr.pair, tmp_path, 0.0, weights=weights)
+    grid = json.loads(manifest.read_text())["grid"]
+    assert (grid["initial_step"], grid["witnesses"]["step"]) == (0.025, 0.05)
+    loaded = load(model, manifest)
+    m = loaded.manifest
+    lp = build_problem(m, loaded.pair, loaded.z, loaded.k, p.Lz, p.LK, refine=True)
+    again = check_c2(lp, tr.cfg.chunk_size)
+    assert again.passed and again.counts == res.counts
+
+
+def test_c2_with_a_violated_centre_is_not_refined():
+    """Finer initial cells cannot mend a centre that no witness relates: the step stays as it was."""
+    tr = _trainer(PAIR_A, {})
+    p, _ = tr.round_problem()
+    from certifier.checks import check_c2
+
+    c2 = check_c2(p, tr.cfg.chunk_size)
+    forged = dataclasses.replace(c2, counts={**c2.counts, "violated": 1})
+    said: list[str] = []
+    q, res = tr.refine_initial(p, forged, said.append)
+    assert q is p and res is forged and tr.cfg.initial_step == 0.05 and not said

@@ -32,6 +32,9 @@ class TrainConfig:
     state_step: float = 0.01
     input_step: float = 0.01
     initial_step: float = 0.01
+    # The witnesses' grid over X0 (None: the initial step). When C2 fails only for its cells' width,
+    # nsr-train halves initial_step and keeps the witnesses on the step they had (Trainer.refine_initial).
+    witness_step: float | None = None
     min_state_step: float | None = None  # adaptive cells: the certifier may split root cells down to these
     min_input_step: float | None = None
     # The source box to certify, [[low, high], ...] per source state (None: the case's own Xh). The
@@ -197,7 +200,7 @@ def load_config(case: str | None, config_file: str | None, preset: str, override
         cfg.target_box = cfg.target_box * pair.target.n
     object.__setattr__(cfg, "_sources", sources)
     origin = config_file or "flags"
-    for key in ("min_state_step", "min_input_step"):
+    for key in ("min_state_step", "min_input_step", "witness_step"):
         val = getattr(cfg, key)
         if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0):
             raise SettingError(f"{key} must be a number > 0, got {val!r}")
@@ -216,6 +219,7 @@ def describe(cfg: TrainConfig) -> list[str]:
         "state_step",
         "input_step",
         "initial_step",
+        "witness_step",
         "min_state_step",
         "min_input_step",
         "source_box",

@@ -41,7 +41,7 @@ def export(
             cfg.state_step,
             cfg.input_step,
             cfg.initial_step,
-            witness_step=cfg.initial_step,
+            witness_step=cfg.witness_step or cfg.initial_step,
             min_state_step=cfg.min_state_step,
             min_input_step=cfg.min_input_step,
             split_weights=weights,

@@ -39,7 +39,8 @@ import torch
 import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
-from certifier.checks import Problem, c3_block, check_c2, finest_radii
+from certifier.checks import CheckResult, Problem, c3_block, check_c2, finest_radii
+from certifier.cover import AxisGrid
 from certifier.engine import block_cells
 from certifier.refine import split_weights
 from formats.errors import raise_if_stopped
@@ -51,6 +52,8 @@ from trainer.nets import Net, PolytopeZ
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
+INITIAL_HALVINGS = 3  # C2 failing only on its cells' width: initial_step / 2, / 4, / 8 are tried
+MAX_INITIAL_CELLS = 250_000  # ... while the initial cells stay below this many
 POOL_MIN_SECONDS = 10.0  # a round's remaining blocks go to a worker pool when they would take longer
 
 
@@ -132,7 +135,7 @@ class Trainer:
             cfg.state_step,
             cfg.input_step,
             cfg.initial_step,
-            cfg.initial_step,
+            cfg.witness_step or cfg.initial_step,
             min_state_step=cfg.min_state_step,
             min_input_step=cfg.min_input_step,
         )
@@ -166,18 +169,56 @@ class Trainer:
             else [all_blocks[i] for i in sorted(self.rng.choice(len(all_blocks), limit, replace=False))]
         )
         self.round_complete = len(self.round_blocks) == len(all_blocks)
-        self.s0 = self.problem.s0grid
-        self.s0c = self.s0.all_centres()
         self.w = self.problem.witnesses
-        # For each initial cell the witness whose output is nearest (the one C2 will most likely use).
-        hw, hc = t.output(self.w, np), s.output(self.s0c, np)
-        best = [int(np.argmin(np.max(np.abs(hw - hc[i]), axis=1))) for i in range(len(hc))]
-        self.w_best = self.w[best]
-        self.r, self.rho_j, self.r0 = self.tcover.r, self.ugrid.radius, self.s0.radius
+        self._initial_cells()
+        self.r, self.rho_j = self.tcover.r, self.ugrid.radius
         self.ce = np.zeros((0, t.n + s.n + s.m))
         self.iteration = 0
         self.history: list[RoundResult] = []
         self.best: tuple | None = None  # (score, z state, k state, round)
+
+    def _initial_cells(self) -> None:
+        """C2's initial cells as training data: their centres, radius, and for each the witness whose
+        output is nearest (the one C2 will most likely use)."""
+        self.s0 = self.problem.s0grid
+        self.s0c = self.s0.all_centres()
+        self.r0 = self.s0.radius
+        hw, hc = self.t.output(self.w, np), self.s.output(self.s0c, np)
+        best = [int(np.argmin(np.max(np.abs(hw - hc[i]), axis=1))) for i in range(len(hc))]
+        self.w_best = self.w[best]
+
+    def refine_initial(self, p: Problem, c2: CheckResult, say: Callable[[str], None]) -> tuple[Problem, CheckResult]:
+        """C2 on finer initial cells, when that is what it lacks: every failing cell's centre has a related
+        witness (none violated), so only the bound over the cell's width fails. The initial step is halved
+        (the witnesses stay) up to INITIAL_HALVINGS times while the cells stay under MAX_INITIAL_CELLS;
+        the first step on which C2 passes is kept for the rest of the run and the export, and said (its
+        source becomes "trainer"). C2 is cheap beside C3; a step on which it still fails is not kept."""
+        counts = c2.counts
+        if c2.passed or counts["violated"] or counts["nonfinite"]:
+            return p, c2
+        cfg, step = self.cfg, self.cfg.initial_step
+        for _ in range(INITIAL_HALVINGS):
+            step /= 2
+            grid = AxisGrid.over(self.s.initial, step)
+            if grid.size > MAX_INITIAL_CELLS:
+                break
+            q = dataclasses.replace(p, s0grid=grid, r0=grid.radius)
+            res = check_c2(q, cfg.chunk_size)
+            if res.passed:
+                say(
+                    f"  C2: {counts['failed']} of {counts['initial_cells']} initial cells failed at initial_step "
+                    f"{cfg.initial_step:g} (their centres pass); initial_step {step:g} passes ({grid.size:,} cells, "
+                    f"witnesses unchanged): using it"
+                )
+                if cfg.witness_step is None:
+                    cfg.witness_step = cfg.initial_step
+                cfg.initial_step = step
+                cfg.sources["initial_step"] = "trainer"
+                cfg.sources.setdefault("witness_step", "built-in")
+                self.problem = dataclasses.replace(self.problem, s0grid=grid, r0=grid.radius)
+                self._initial_cells()
+                return q, res
+        return p, c2
 
     def init_networks(self) -> None:
         """Networks and optimisers from the guess numbered ``self.restarts`` (see ``initial_guess``)."""
@@ -336,6 +377,7 @@ class Trainer:
         zb_used, kb_used = p.Lz, p.LK
         self.k_rounding = p.k_error  # what the deployed float32 K may differ by: the losses aim past it
         c2 = check_c2(p, cfg.chunk_size)
+        p, c2 = self.refine_initial(p, c2, progress or (lambda s: None))
         failed, pairs, done = 0, 0, 0
         sub = {"b_domain": 0, "c_output": 0, "d_relation": 0}
         last_say = time.perf_counter()
