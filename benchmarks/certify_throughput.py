@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from certifier.bounds import lipschitz_bounds
-from certifier.engine import Options, build_problem, run
+from certifier.engine import Options, run
 from certifier.load import load
+from certifier.problem import build_problem
 from formats.network import Affine
 
 ROOT = Path(__file__).resolve().parents[1]

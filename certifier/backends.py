@@ -31,7 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from certifier.checkpoint import code_fingerprint
-from certifier.checks import Problem, c3_block
+from certifier.checks import c3_block
+from certifier.problem import Problem, build_problem
 from certifier.results import StepResult
 
 RETRIES = 2  # fresh pools after a worker died, before giving up
@@ -96,7 +97,6 @@ def problem_for(payload: Payload) -> Problem:
     if payload.key in _CACHE:
         return _CACHE[payload.key]
     import cases
-    from certifier.engine import build_problem
     from formats.manifest import parse_manifest
     from formats.model import parse_model
 

@@ -8,7 +8,6 @@ radius-free version already fails at a centre that is itself a genuine counterex
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,14 +16,12 @@ from cases.audit import audit_system
 from cases.system import System, closed_loop_step
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
-from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
+from certifier.problem import Problem
 from certifier.refine import Refinement, refine_block
 from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
-from certifier.rounding import Rounding, network_rounding
 from certifier.rows import row_max, row_max_abs, row_min
 from formats.model import clamp_range
-from formats.network import Network
 
 
 @dataclass
@@ -52,130 +49,6 @@ class CheckResult:
             "worst": self.worst,
             "details": self.details,
         }
-
-
-@dataclass
-class Problem:
-    """Everything the grid checks need, built from the loaded files once C1 has passed."""
-
-    target: System
-    source: System
-    z: Network
-    k: Network
-    Lz: float
-    LK: float
-    eps: float
-    delta: float
-    tcover: TCover
-    ugrid: AxisGrid
-    ucentres: np.ndarray
-    rho: float
-    s0grid: AxisGrid
-    r0: float
-    witnesses: np.ndarray
-    rounding: Rounding
-    refine: Refinement | None = None  # adaptive cells (None: the uniform grid, as in spec v1.1)
-
-    @property
-    def z_error(self) -> float:
-        return self.rounding.z_error
-
-    @property
-    def k_error(self) -> float:
-        return self.rounding.k_error
-
-    @staticmethod
-    def over(
-        target: System,
-        source: System,
-        z: Network,
-        k: Network,
-        Lz: float,
-        LK: float,
-        eps: float,
-        delta: float,
-        state_step: float,
-        input_step: float,
-        initial_step: float,
-        witness_step: float | None,
-        witness_points=None,
-        min_state_step: float | None = None,
-        min_input_step: float | None = None,
-    ) -> Problem:
-        """The covers of the spec for these systems and steps (used by the certifier and the trainer),
-        and the networks' rounding bounds on the boxes the checks use (FormatError when out of range).
-        With a minimum step, C3 refines the root cells adaptively (weights 1 until measured)."""
-        from formats.manifest import Grid
-
-        grid = Grid(state_step, input_step, initial_step, witness_step, witness_points, min_state_step, min_input_step)
-        grids = Grids.over(target.states, source.states, source.inputs, source.initial, target.initial, grid)
-        adaptive = min_state_step is not None or min_input_step is not None
-        return Problem.on(target, source, z, k, Lz, LK, eps, delta, grids, state_step, grid if adaptive else None)
-
-    @staticmethod
-    def on(
-        target,
-        source,
-        z,
-        k,
-        Lz: float,
-        LK: float,
-        eps: float,
-        delta: float,
-        grids: Grids,
-        state_step: float,
-        refine_grid=None,
-        bounds: str = "closed-loop",
-    ) -> Problem:
-        """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds.
-        With ``refine_grid`` (a manifest ``Grid``), C3 refines the root cells adaptively."""
-        tcover = TCover(target, source, state_step, eps)
-        refine = None
-        if refine_grid is not None:
-            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, bounds)
-        p = Problem(
-            target=target,
-            source=source,
-            z=z,
-            k=k,
-            Lz=Lz,
-            LK=LK,
-            eps=eps,
-            delta=delta,
-            tcover=tcover,
-            ugrid=grids.inputs,
-            ucentres=grids.inputs.all_centres(),
-            rho=grids.rho,
-            s0grid=grids.initial,
-            r0=grids.r0,
-            witnesses=grids.witnesses(),
-            rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, grids.rho, delta)),
-            refine=refine,
-        )
-        return p if refine is None else dataclasses.replace(p, refine=refine.for_problem(p))
-
-    def with_networks(self, z: Network, k: Network, Lz: float, LK: float) -> Problem:
-        """The same covers with other networks (the trainer's rounds); rounding bounds recomputed."""
-        reach = _source_reach(self.source, self.tcover.r, self.rho, self.delta)
-        rounding = network_rounding(z, k, self.target, self.source, reach)
-        p = dataclasses.replace(self, z=z, k=k, Lz=Lz, LK=LK, rounding=rounding)
-        return p if p.refine is None else dataclasses.replace(p, refine=p.refine.for_problem(p))
-
-    def zval(self, x: np.ndarray, xh: np.ndarray) -> np.ndarray:
-        return self.z.forward(np.concatenate([x, xh], axis=1))[:, 0]
-
-    def interface(self, x: np.ndarray, xh: np.ndarray, uh: np.ndarray) -> np.ndarray:
-        """K in float64, as the checks evaluate it."""
-        return self.k.forward(np.concatenate([x, xh, uh], axis=1))
-
-
-def _source_reach(source: System, r: float, rho: float, delta: float) -> float:
-    """How far outside Xh a source successor that is not exempt, and its box, can reach: 2 rho_hat + 2 delta
-    (with room for rounding). z is compared there, so its rounding bound must cover it."""
-    rhoh = source.lipschitz.x * r + source.lipschitz.u * rho
-    return 2.0 * (rhoh + delta) * (1 + 1e-6) + 1e-9 * (
-        1.0 + float(np.max(np.abs(source.states.high - source.states.low)))
-    )
 
 
 # --------------------------------------------------------------------------------------------- C0

@@ -23,10 +23,11 @@ import numpy as np
 from certifier.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
 from certifier.bounds import Bounds
 from certifier.checkpoint import Checkpoint
-from certifier.checks import CheckResult, Problem, c3_block, c3_result, check_c0, check_c1, check_c2
+from certifier.checks import CheckResult, c3_block, c3_result, check_c0, check_c1, check_c2
 from certifier.cover import TCover
 from certifier.crosscheck import crosscheck
 from certifier.load import Loaded, with_spec
+from certifier.problem import Problem, block_cells, plan
 from certifier.results import StepResult, total
 from formats.errors import Terminated
 
@@ -87,17 +88,6 @@ class Outcome:
         return self
 
 
-def build_problem(m, pair, z, k, Lz, LK, refine: bool, bounds: str = "closed-loop") -> Problem:
-    """The manifest's problem (covers, centres, rounding bounds) for the loaded pair and networks."""
-    from certifier.cover import Grids
-
-    target, source = with_spec(pair.target, m.target), with_spec(pair.source, m.source)
-    grids = Grids.of_manifest(m)
-    return Problem.on(
-        target, source, z, k, Lz, LK, m.epsilon, m.delta, grids, m.grid.state_step, m.grid if refine else None, bounds
-    )
-
-
 def cost_of(loaded: Loaded) -> dict:
     """Cover sizes from the grids alone (nothing is enumerated), in Python ints."""
     m, g = loaded.manifest, loaded.grids
@@ -112,33 +102,6 @@ def cost_of(loaded: Loaded) -> dict:
         "witnesses": g.witness_count,
         "initial_pairs": g.initial.size * g.witness_count,
     }
-
-
-def plan(loaded: Loaded, zb: Bounds, kb: Bounds, refine: bool, bounds: str = "closed-loop") -> Problem:
-    """The loaded certificate's problem, on the grids built at loading."""
-    m = loaded.manifest
-    target, source = with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source)
-    return Problem.on(
-        target,
-        source,
-        loaded.z,
-        loaded.k,
-        zb.used,
-        kb.used,
-        m.epsilon,
-        m.delta,
-        loaded.grids,
-        m.grid.state_step,
-        m.grid if refine else None,
-        bounds,
-    )
-
-
-def block_cells(p: Problem, chunk: int) -> int:
-    """T-cover cells per block: ``chunk`` on the uniform grid (each cell costs one row per input cell,
-    batched inside the block); with refinement, about ``chunk`` root pairs (a root costs a whole tree,
-    and blocks are what workers share). Results do not depend on it (blocks add up order-free)."""
-    return chunk if p.refine is None else max(1, chunk // max(1, len(p.ucentres)))
 
 
 def refuse_if_too_expensive(cost: dict, opts: Options) -> None:

@@ -493,25 +493,6 @@ def split_weights(p) -> list[float]:
     return [float(f"{w:.6g}") for w in measure_split_weights(p)]
 
 
-def write_split_weights(model, manifest, bounds: str = "closed-loop") -> list[float]:
-    """Measure the split weights of a certificate on disk (with the bounds of level ``bounds``) and write
-    them into its manifest's ``grid.split_weights`` (atomically), as nsr-train's export does."""
-    import json
-    from pathlib import Path
-
-    from certifier.bounds import lipschitz_bounds
-    from certifier.engine import plan
-    from certifier.load import load
-    from formats.files import write_json_atomic
-
-    loaded = load(model, manifest)
-    weights = split_weights(plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True, bounds))
-    doc = json.loads(Path(manifest).read_text())
-    doc["grid"]["split_weights"] = weights
-    write_json_atomic(Path(manifest), doc)
-    return weights
-
-
 class _Pair:
     """The margins (b), (c) and the Lipschitz (d) of a batch of (leaf, input) rows for a given kappa."""
 
@@ -621,4 +602,4 @@ def _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref: Re
         st.tally(name).record(margin, failed[name][fi], viol[name][fi], worst_first, row)
 
 
-__all__ = ["Refinement", "measure_split_weights", "out_test", "refine_block", "split_weights", "write_split_weights"]
+__all__ = ["Refinement", "measure_split_weights", "out_test", "refine_block", "split_weights"]

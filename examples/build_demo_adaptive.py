@@ -17,7 +17,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from certifier.refine import write_split_weights
+from certifier.problem import write_split_weights
 from formats.files import write_json_atomic
 from formats.versions import MANIFEST_VERSION
 

@@ -38,7 +38,7 @@ def build(
     initial sets shrink to [-0.8 H, 0.8 H]^2), ``levels`` the halvings allowed per dimension (the case's
     minimum steps are 4 levels below its roots), ``case`` the pair's reference (the tests plant variants of
     the pendulum's dynamics this way), ``bugs`` go to ``reference_networks`` (and planted networks)."""
-    from certifier.refine import write_split_weights
+    from certifier.problem import write_split_weights
     from formats.certificate import system_spec
 
     pair = cases.load(case)

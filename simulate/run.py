@@ -17,8 +17,8 @@ import numpy as np
 from cases.system import closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import best_witnesses
-from certifier.engine import build_problem
 from certifier.load import Loaded, with_spec
+from certifier.problem import build_problem
 
 INPUT_MODES = ("controller", "random", "adversarial")
 

@@ -133,7 +133,7 @@ def test_relaxation_over_a_form_bounds_the_network_on_the_form():
 def _problem(case: str, **net_kw):
     """A Problem for a case with its hand-written networks (pendulum) or the shipped demo networks."""
     from certifier.bounds import lipschitz_bounds
-    from certifier.checks import Problem
+    from certifier.problem import Problem
 
     pair = cases.load(case)
     if case == "pendulum":

@@ -316,7 +316,7 @@ def test_onnxruntime_is_compared_where_the_checks_look(linear_cert, monkeypatch)
     def skewed(data, x, xh, uh, level="all"):
         z, k = real(data, x, xh, uh, level)
         if "c" not in seen:  # the first cell centre the sample takes
-            from certifier.engine import plan
+            from certifier.problem import plan
 
             p = plan(loaded, *X_bounds(loaded), True)
             _idx, X0, XH0 = p.tcover.cells(*p.tcover.blocks(16384)[0])

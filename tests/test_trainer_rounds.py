@@ -96,7 +96,7 @@ def test_c2_failing_on_its_cells_width_gets_finer_initial_cells_and_the_export_c
     centre has a related witness). The trainer halves the initial step, keeps the witnesses, says so,
     and the exported certificate's C2 (as nsr-certify builds it from the files) passes."""
     from certifier.checks import check_c2
-    from certifier.engine import build_problem
+    from certifier.problem import build_problem
 
     tr = _trainer(PAIR_A, {})
     p, weights = tr.round_problem()

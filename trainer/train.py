@@ -39,9 +39,9 @@ import torch
 import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
-from certifier.checks import CheckResult, Problem, c3_block, check_c2, finest_radii
+from certifier.checks import CheckResult, c3_block, check_c2, finest_radii
 from certifier.cover import AxisGrid
-from certifier.engine import block_cells
+from certifier.problem import Problem, block_cells
 from certifier.refine import split_weights
 from formats.errors import raise_if_stopped
 from formats.files import write_bytes_atomic
