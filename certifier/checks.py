@@ -373,8 +373,8 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
 def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) -> dict:
     """C3 on the T-cover cells of base indices [start, stop): counts, minimum margins, worst rows.
 
-    With ``collect > 0`` it also returns up to that many failing (x, x_hat, u_hat) rows (the trainer's
-    counterexamples); the certifier itself never collects."""
+    With ``collect > 0`` it also returns up to that many failing cells as (x, x_hat, u_hat, half-widths)
+    rows (the trainer's counterexamples, as boxes); the certifier itself never collects."""
     idx, X, XH = p.tcover.cells(start, stop)
     st = StepResult(cells=len(X))
     failures = st.failures
@@ -451,7 +451,9 @@ def step_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) 
         if collect:
             bad = ~(mb >= 0) | ~(mc >= 0) | ~(md > 0)
             if bad.any() and sum(len(f) for f in failures) < collect:
-                failures.append(np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect])
+                half = np.r_[p.tcover.grid.steps, p.ugrid.steps] / 2
+                rows = np.concatenate([x[bad], xh[bad], p.ucentres[uj[bad]]], axis=1)[:collect]
+                failures.append(np.concatenate([rows, np.broadcast_to(half, rows.shape)], axis=1))
         for name, (margin, failed, viol) in checks.items():
 
             def row(i, k, status, margin=margin, ci=ci, uj=uj, x=x, xh=xh, name=name, terms=terms):  # used at once

@@ -421,7 +421,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     if collect:
         bad = any_fail & final
         if bad.any() and sum(len(f) for f in st.failures) < collect:
-            st.failures.append(np.concatenate([x[bad], xh[bad], uh[bad]], axis=1)[:collect])
+            st.failures.append(np.concatenate([x[bad], xh[bad], uh[bad], hw[bad]], axis=1)[:collect])
     fi = np.nonzero(final)[0]
     if len(fi):
         kbound = ("lipschitz", "interval", "linear")

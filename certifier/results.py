@@ -262,7 +262,7 @@ class StepResult:
     c_output: Tally = field(default_factory=Tally)
     d_relation: Tally = field(default_factory=Tally)
     tree: TreeStats | None = None  # adaptive refinement only
-    failures: list = field(default_factory=list, repr=False)  # (x, x_hat, u_hat) rows for the trainer only
+    failures: list = field(default_factory=list, repr=False)  # (x, x_hat, u_hat, half-widths) rows: the trainer only
 
     COUNTS = ("cells", "out_cells", "active_cells", "pairs", "exempt", "nonfinite", "evaluations")
 

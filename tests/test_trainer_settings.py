@@ -162,7 +162,12 @@ def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
     assert "cut by the budget" in res.output
 
 
-def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
+@pytest.mark.parametrize(
+    "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")], ids=["INT", "TERM"]
+)
+def test_a_stop_signal_writes_the_best_attempt_and_a_checkpoint(tmp_path, sig, code, word):
+    """Ctrl-C, or SIGTERM (a CI job's timeout): the best attempt and a checkpoint are written, and the
+    exit code says which signal stopped the run."""
     # unbuffered: the signal comes right after round 1's line, not when a pipe buffer fills rounds later
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(
@@ -190,17 +195,17 @@ def test_sigint_writes_the_best_attempt_and_a_checkpoint(tmp_path):
     for line in proc.stdout:
         lines.append(line)
         if line.startswith("round 1:"):
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             break
     try:
         rest, _ = proc.communicate(timeout=60)
     except subprocess.TimeoutExpired as exc:
         proc.kill()
         more = exc.output.decode(errors="replace") if isinstance(exc.output, bytes) else exc.output or ""
-        raise AssertionError("nsr-train went on after SIGINT:\n" + "".join(lines) + more) from None
+        raise AssertionError(f"nsr-train went on after {sig!r}:\n" + "".join(lines) + more) from None
     out = "".join(lines) + rest
-    assert proc.returncode == 130, out
-    assert "interrupted" in out
+    assert proc.returncode == code, out
+    assert f"{word}: writing the best attempt" in out
     assert (tmp_path / "manifest.json").is_file() and (tmp_path / "checkpoint.pt").is_file()
     assert json.loads((tmp_path / "manifest.json").read_text())["training"]["interrupted"] is True
 

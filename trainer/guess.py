@@ -35,6 +35,30 @@ class LinearGuess:
     bounds: np.ndarray  # (k,)
     residual: float  # of the matching equations (0: the linearised systems match exactly)
     lam: float
+    pi: np.ndarray | None = None  # (n, nh): the relation's error coordinates are w = x - Pi xh
+
+    def target_reach(self, source_box: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+        """An outer box of the target states the relation holds for some source state in ``source_box``
+        (low, high): Pi xh over the box plus the error polytope's bounding box (each coordinate's
+        largest |w_i| over any n independent faces, a parallelepiped that contains the polytope, and
+        over a face of w_i alone). None when the faces do not bound every error coordinate."""
+        if self.pi is None:
+            return None
+        n = self.pi.shape[0]
+        G, b = self.faces[:, :n], self.bounds
+        wmax = np.full(n, np.inf)
+        chain = G[:n]
+        if np.linalg.matrix_rank(chain) == n:
+            wmax = np.abs(np.linalg.inv(chain)) @ b[:n]
+        for row, bound in zip(G[n:], b[n:]):
+            nz = np.flatnonzero(row)
+            if len(nz) == 1:
+                wmax[nz[0]] = min(wmax[nz[0]], bound / abs(row[nz[0]]))
+        if not np.all(np.isfinite(wmax)):
+            return None
+        lo, hi = np.asarray(source_box[0], float), np.asarray(source_box[1], float)
+        centre, half = self.pi @ ((lo + hi) / 2), np.abs(self.pi) @ ((hi - lo) / 2)
+        return centre - half - wmax, centre + half + wmax
 
 
 def _jacobian(fn, x0: np.ndarray, u0: np.ndarray, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -141,4 +165,4 @@ def linear_guess(target: System, source: System, eps: float, lam: float = 0.5, r
     faces = np.concatenate([G, -G @ Pi], axis=1)
     faces[np.abs(faces) < 1e-12] = 0.0  # rounding noise of the differences, not structure
     gains[np.abs(gains) < 1e-12] = 0.0
-    return LinearGuess(gains, k0, faces, b, res, lam)
+    return LinearGuess(gains, k0, faces, b, res, lam, Pi)

@@ -43,7 +43,7 @@ from certifier.checks import CheckResult, c3_block, check_c2, finest_radii
 from certifier.cover import AxisGrid
 from certifier.problem import Problem, block_cells
 from certifier.refine import split_weights
-from formats.errors import raise_if_stopped
+from formats.errors import Terminated, raise_if_stopped
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.config import SettingError, TrainConfig
@@ -54,6 +54,8 @@ MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sample
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
 INITIAL_HALVINGS = 3  # C2 failing only on its cells' width: initial_step / 2, / 4, / 8 are tried
 MAX_INITIAL_CELLS = 250_000  # ... while the initial cells stay below this many
+BOX_ROOM = 0.05  # the box losses aim this far inside each margin (relative)
+BOX_BATCH = 1024  # counterexample boxes per step in the box losses (each costs 1 + 2d closed-loop steps)
 POOL_MIN_SECONDS = 10.0  # a round's remaining blocks go to a worker pool when they would take longer
 
 
@@ -115,7 +117,13 @@ class Trainer:
         self.cfg, self.pair = cfg, pair
         torch.manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
-        t, s = narrowed(pair.target, cfg.target_box, "target_box"), narrowed(pair.source, cfg.source_box)
+        s = narrowed(pair.source, cfg.source_box)
+        if cfg.target_box is None:
+            reach = guessed_target_box(cfg, pair.target, s)
+            if reach is not None:
+                cfg.target_box = reach
+                cfg.sources["target_box"] = "trainer"
+        t = narrowed(pair.target, cfg.target_box, "target_box")
         self.t, self.s = t, s
         self.device = torch.device(resolve_device(cfg.device))
         self.restarts = 0
@@ -172,7 +180,8 @@ class Trainer:
         self.w = self.problem.witnesses
         self._initial_cells()
         self.r, self.rho_j = self.tcover.r, self.ugrid.radius
-        self.ce = np.zeros((0, t.n + s.n + s.m))
+        # Counterexamples: failing leaves as boxes, (centre, half-widths) per (x, x_hat, u_hat) coordinate.
+        self.ce = np.zeros((0, 2 * (t.n + s.n + s.m)))
         self.iteration = 0
         self.history: list[RoundResult] = []
         self.best: tuple | None = None  # (score, z state, k state, round)
@@ -276,6 +285,63 @@ class Trainer:
 
     # ------------------------------------------------------------------------------ losses
 
+    def _boxes(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """A batch of counterexample boxes (centres, half-widths), or None when there are none."""
+        if not len(self.ce):
+            return None
+        d = self.ce.shape[1] // 2
+        b = self.ce[self.rng.integers(0, len(self.ce), min(len(self.ce), BOX_BATCH))]
+        return self._t(b[:, :d]), self._t(b[:, d:])
+
+    def box_losses(self, centre: torch.Tensor, half: torch.Tensor) -> dict[str, torch.Tensor]:
+        """C3's margins (b), (c), (d) over leaf boxes ``centre +- half``, bounded as the closed-loop level
+        bounds them, to first order: a quantity q over the box is q(c) +- sum_i |q(c + h_i e_i) -
+        q(c - h_i e_i)| / 2, exact where q is affine over the box (the closed loop through K, the
+        successors' outputs and z at the successors), so that a loss of zero is a leaf the certifier's
+        closed-loop level passes up to curvature and rounding. ``box`` is what is trained (per leaf the
+        smaller of "out of R" and "margins hold"); ``box_b``, ``box_c``, ``box_d`` are the margins' parts,
+        for the round lines. Exempt leaves (source successor box outside Xh) count nothing."""
+        cfg, t, s = self.cfg, self.t, self.s
+        n, nh = t.n, s.n
+        B, d = centre.shape
+        eye = torch.eye(d, dtype=centre.dtype, device=centre.device)
+        offsets = torch.cat([torch.zeros_like(eye[:1]), eye, -eye])  # (1 + 2d, d)
+        V = (centre[None] + offsets[:, None, :] * half[None]).reshape(-1, d)
+        x, xh, uh = V[:, :n], V[:, n : n + nh], V[:, n + nh :]
+        _, y, yh = closed_loop_step(t, s, lambda a, b, c: self.k(torch.cat([a, b, c], 1)), x, xh, uh, torch)
+
+        def spread(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            q = q.reshape(1 + 2 * d, B, -1)
+            return q[0], ((q[1 : 1 + d] - q[1 + d :]).abs() / 2).sum(0)
+
+        dl, eps = cfg.delta, cfg.epsilon
+        z_c, z_r = spread(self.z(torch.cat([x, xh], 1)))
+        y_c, y_r = spread(y)
+        y_r = y_r + t.lipschitz.u * self.k_rounding  # the deployed float32 K may differ by this much
+        yh_c, yh_r = spread(yh)
+        e_c, e_r = spread(t.output(y, torch) - s.output(yh, torch))
+        zs_c, zs_r = spread(self.z(torch.cat([y, yh], 1)))
+        lo, hi = self._t(s.states.low), self._t(s.states.high)
+        exempt = ((yh_c + yh_r + dl < lo) | (yh_c - yh_r - dl > hi)).any(dim=1)
+        w = (~exempt).detach().double()
+        nact = w.sum().clamp(min=1.0)
+        room = torch.minimum(y_c - self._t(t.states.low), self._t(t.states.high) - y_c)
+        # The certifier's margins with a little room (BOX_ROOM of epsilon, of z's value at the centre) for
+        # what the first-order estimate leaves out. A leaf passes when it is out of R (z below -delta on
+        # it) or when its margins hold: its loss is the smaller of the two, zero exactly when it passes.
+        b = torch.relu(y_r + dl - room).max(dim=1).values
+        c = torch.relu(e_c.abs() + e_r - (1 - BOX_ROOM) * (eps - dl)).max(dim=1).values
+        room_z = BOX_ROOM * zs_c.detach().abs()[:, 0]
+        d_ = torch.relu(dl + self.problem.z_error + room_z - (zs_c - zs_r)[:, 0])
+        out = torch.relu(z_c[:, 0] + z_r[:, 0] + dl + room_z)
+        per_box = torch.minimum(out, 10 * (b + c) + d_) * w
+        return {
+            "box": per_box.sum() / nact,
+            "box_b": (b * w).sum() / nact,
+            "box_c": (c * w).sum() / nact,
+            "box_d": (d_ * w).sum() / nact,
+        }
+
     def _batch(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         B = self.cfg.batch
         nce = min(len(self.ce), B // 2)
@@ -289,9 +355,9 @@ class Trainer:
         x[:half] += self.rng.uniform(-0.5, 0.5, (half, self.t.n)) * g[: self.t.n]
         xh[:half] += self.rng.uniform(-0.5, 0.5, (half, self.s.n)) * g[self.t.n :]
         if nce:
-            c = self.ce[self.rng.integers(0, len(self.ce), nce)]
+            c = self.ce[self.rng.integers(0, len(self.ce), nce)]  # the boxes' centres
             n, nh = self.t.n, self.s.n
-            x, xh, uh = np.r_[x, c[:, :n]], np.r_[xh, c[:, n : n + nh]], np.r_[uh, c[:, n + nh :]]
+            x, xh, uh = np.r_[x, c[:, :n]], np.r_[xh, c[:, n : n + nh]], np.r_[uh, c[:, n + nh : n + nh + self.s.m]]
         return self._t(x), self._t(xh), self._t(uh)
 
     def _t(self, a: np.ndarray) -> torch.Tensor:
@@ -325,7 +391,13 @@ class Trainer:
         l_4 = torch.relu(m_z + Lz * r + dl + zc)[~good].mean() if (~good).any() else zc.sum() * 0
         zw = self.z(torch.cat([self._t(self.w_best), self._t(self.s0c)], 1))[:, 0]
         l_1 = torch.relu(m_z + Lz * self.r0 + dl - zw).mean()
-        return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, "Lz": Lz, "LK": LK}
+        boxes = self._boxes()
+        zero = zc.sum() * 0
+        box = self.box_losses(*boxes) if boxes is not None else dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
+        return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, **box} | {
+            "Lz": Lz,
+            "LK": LK,
+        }
 
     def train_steps(self, count: int, deadline: float = float("inf")) -> dict[str, float]:
         last = {}
@@ -336,10 +408,11 @@ class Trainer:
             phase_v = (self.iteration // self.cfg.period) % 2 == 1
             L = self.losses()
             if phase_v:
-                loss = L["init"] + L["in"] + L["out"] + L["d"] + 1e-4 * L["Lz"]
+                loss = L["init"] + L["in"] + L["out"] + L["d"] + 10 * L["box"] + 1e-4 * L["Lz"]
                 opt = self.opt_z
             else:
-                loss = 10 * L["c"] + 10 * L["b"] + L["d"] + 0.1 * L["match"] + 1e-4 * L["LK"]
+                loss = 10 * (L["c"] + L["b"] + L["box"]) + L["d"]
+                loss = loss + 0.1 * L["match"] + 1e-4 * L["LK"]
                 opt = self.opt_k
             opt.zero_grad()
             loss.backward()
@@ -398,7 +471,7 @@ class Trainer:
                 )
         complete = done == len(tasks)
         fails = [f for i in sorted(fails_of) for f in fails_of[i]]
-        F = np.concatenate(fails) if fails else np.zeros((0, t.n + s.n + s.m))
+        F = np.concatenate(fails) if fails else np.zeros((0, 2 * (t.n + s.n + s.m)))  # boxes: centres, half-widths
         if len(F) > collect:
             F = F[self.rng.choice(len(F), collect, replace=False)]
         c2f = int(c2.counts["failed"])
@@ -520,7 +593,10 @@ class Trainer:
         self.opt_z.load_state_dict(state["opt_z"])
         self.opt_k.load_state_dict(state["opt_k"])
         self.iteration = state["iteration"]
-        self.ce = state["ce"]
+        ce = state["ce"]
+        if ce.shape[1] == self.ce.shape[1] // 2:  # a checkpoint of before the boxes: centres only
+            ce = np.concatenate([ce, np.zeros_like(ce)], axis=1)
+        self.ce = ce
         self.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
         self.history = state["history"]
@@ -542,6 +618,24 @@ def narrowed(system: System, box: list[list[float]] | None, key: str = "source_b
     if np.any(lo > hi):
         raise SettingError(f"{key} {new} does not meet the {which}'s initial set {system.initial}")
     return dataclasses.replace(system, states=new, initial=Box(lo, hi))
+
+
+def guessed_target_box(cfg: TrainConfig, target: System, source: System) -> list[list[float]] | None:
+    """Where no target box is set: the target states the first linear guess's relation reaches from
+    the source box (``LinearGuess.target_reach``), widened by a root cell and a tenth of its half-width
+    for the successors' room, inside the case's X. None when there is no guess or it saves nothing.
+    Only a setting: the certificate names the box, and every check runs on it."""
+    g = initial_guess(cfg, target, source, 0)
+    reach = None if g is None else g.target_reach((source.states.low, source.states.high))
+    if reach is None:
+        return None
+    lo, hi = reach
+    room = cfg.state_step + 0.1 * (hi - lo) / 2
+    lo = np.maximum(np.floor((lo - room) * 1000) / 1000, target.states.low)  # outward to 0.001
+    hi = np.minimum(np.ceil((hi + room) * 1000) / 1000, target.states.high)
+    if np.all(lo <= target.states.low) and np.all(hi >= target.states.high):
+        return None
+    return [[float(a), float(b)] for a, b in zip(lo, hi)]
 
 
 GUESS_LAMBDAS = (0.5, 0.3, 0.7)  # the closed loop's contraction per restart of the linear guess
@@ -635,6 +729,11 @@ def train(
             else "random weights"
         )
     )
+    if cfg.sources.get("target_box") == "trainer":
+        say(
+            f"target box {cfg.target_box} (trainer: where the guess's relation reaches from the source box, "
+            "plus a root cell and 10%; set target_box to choose another)"
+        )
     if not tr.round_complete:
         say(
             f"in-process rounds check {len(tr.round_blocks):,} sampled blocks of the cover (they can never report a PASS)"
@@ -663,9 +762,12 @@ def train(
                 say(f"  collapse: {why}; restarting from another guess")
                 tr.restart()
                 first = tr.guess is not None
-    except KeyboardInterrupt:
-        tr.interrupted = True
-        say("interrupted: writing the best attempt so far and a checkpoint")
+    except (KeyboardInterrupt, Terminated) as exc:  # Ctrl-C, or SIGTERM (a CI job's timeout, a supervisor)
+        tr.interrupted, tr.stopped_by = True, type(exc)
+        say(
+            ("interrupted" if isinstance(exc, KeyboardInterrupt) else "terminated")
+            + ": writing the best attempt so far and a checkpoint"
+        )
         if checkpoint is not None:
             tr.save(checkpoint)
     tr.restore_best()
