@@ -48,6 +48,17 @@ def _gamma(k: int) -> float:
     return k * U / (1.0 - k * U)
 
 
+def _abs_sum(g: np.ndarray) -> np.ndarray:
+    """An upper bound of the exact sum of |g| over the last axis, whatever order numpy adds in (pairwise,
+    SIMD lanes): a float64 sum of k non-negative terms is within gamma(k - 1) of the exact sum,
+    relatively, so the float sum times (1 + gamma(k + 1)), rounded up, holds it. A fixed allowance does
+    not: the 8 units radius had were exceeded by numpy's pairwise sum from k = 23 to 31 on, depending on
+    the values, and by a sequential sum from k = 11 (tests/test_closed_loop.py)."""
+    k = g.shape[-1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.nextafter(np.sum(np.abs(g), axis=-1) * (1.0 + _gamma(k + 1)), np.inf)
+
+
 class Form:
     """An affine form (see the module doc). Arithmetic is rigorous; values are never compared."""
 
@@ -88,7 +99,7 @@ class Form:
 
     def radius(self) -> np.ndarray:
         """An upper bound of |value - c| over the set."""
-        return _up(np.sum(np.abs(self.g), axis=-1) + self.e)
+        return _up(_abs_sum(self.g) + self.e)
 
     def lower(self) -> np.ndarray:
         """A lower bound of every value in the set (elementwise)."""
@@ -135,7 +146,7 @@ class Form:
             return Form(c, g, _up(e + extra))
 
     def _mag(self) -> np.ndarray:
-        return np.abs(self.c) + np.sum(np.abs(self.g), axis=-1) + self.e
+        return np.abs(self.c) + _abs_sum(self.g) + self.e
 
     # -------------------------------------------------------------------- linear operations
 
@@ -168,7 +179,7 @@ class Form:
             self._like(other)  # refuse what is not a number or an array
             return self._scale(other)
         b = self._like(other)
-        ga, gb = np.sum(np.abs(self.g), axis=-1), np.sum(np.abs(b.g), axis=-1)
+        ga, gb = _abs_sum(self.g), _abs_sum(b.g)
         ac, bc = np.abs(self.c), np.abs(b.c)
         c = self.c * b.c
         g = self.c[..., None] * b.g + b.c[..., None] * self.g

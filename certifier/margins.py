@@ -2,7 +2,7 @@
 
 Each term is what a cell, an input cell or rounding adds on top of the centre's values; dropping any one
 of them makes the certifier unsound, and the test suite plants a certificate for each that only that
-term catches (tests/test_soundness_terms.py). ``p`` is a ``certifier.checks.Problem``.
+term catches (tests/test_soundness_terms.py). ``p`` is a ``certifier.problem.Problem``.
 
 Rounding (spec repairs 12 and 13): the networks' evaluation errors come from ``certifier.rounding``
 (derived a priori from the weights); the case's dynamics and outputs, evaluated in float64, are taken

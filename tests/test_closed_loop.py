@@ -69,6 +69,26 @@ def test_a_form_without_its_remainder_no_longer_encloses():
     assert not _holds(Form(f.c, f.g, np.zeros_like(f.e)), values)
 
 
+@pytest.mark.parametrize("k", [5, 36, 100, 1000, "F"])
+def test_a_forms_radius_holds_the_exact_sum_whatever_order_numpy_adds_in(k):
+    """One large generator and k - 1 just below half an ulp of it: numpy's pairwise sum rounds down at
+    every addition into the large one (15 units of roundoff lost at k = 100), and a Fortran-ordered
+    array is summed sequentially (k - 1 units at k = 12, case "F"), so a fixed allowance of 8 units (what
+    radius had) was not an upper bound; the exact sum (fractions) must never exceed the bound."""
+    from fractions import Fraction
+
+    from certifier.affine import Form, U
+
+    order, k = ("F", 12) if k == "F" else ("C", k)
+    small = U * (1 - 2.0**-20)
+    g = np.full((3, 2, k), small, order=order)  # Fortran order: the generator axis is strided
+    g[:, :, 0] = 1.0
+    f = Form(np.zeros((3, 2)), g, np.full((3, 2), small))
+    exact = 1 + k * Fraction(small)  # k - 1 small generators and the remainder
+    for bound in (f.radius(), f.upper(), -f.lower(), f._mag()):
+        assert all(Fraction(float(v)) >= exact for v in bound.ravel())
+
+
 def test_unsupported_code_is_refused_not_guessed():
     """What the module does not model raises: numpy's ufuncs on forms, branching on a value, unknown
     xp functions, division by a form, float conversion."""
