@@ -123,6 +123,7 @@ _POOL: dict = {}
 
 def _worker_init(payload: Payload) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    tune_malloc()
     from cases.registry import strict_imports
 
     strict_imports()  # this process only checks: no unhashed module is imported, whatever imports it
@@ -207,17 +208,25 @@ def _fingerprint() -> str:
     return own_fingerprint()
 
 
-def _tune_malloc() -> bool:
-    """Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536: give glibc back its default behaviour
-    (200 times fewer page faults on nsr's blocks). A no-op where there is no glibc."""
+def tune_malloc() -> bool:
+    """Keep glibc from returning and re-faulting the blocks' large temporaries: the mmap threshold at
+    its 64-bit maximum (32 MiB; arrays below it come from the heap, reused) and the trim threshold at
+    128 MiB. Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536, which page-faults about 200 times
+    more. Called at the start of every command and worker; results do not depend on it, only page
+    faults and time (``benchmarks/page_faults.py``; NSR_MALLOC_TUNING=off leaves glibc as it is). A no-op
+    where there is no glibc."""
     import ctypes
 
+    if os.environ.get("NSR_MALLOC_TUNING") == "off":  # the benchmark's baseline
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
     try:
         libc = ctypes.CDLL("libc.so.6")
-    except OSError:
+        return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 * 1024 * 1024)) & bool(
+            libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024 * 1024)
+        )
+    except (OSError, AttributeError):  # no glibc, or a libc without mallopt
         return False
-    M_TRIM_THRESHOLD = -1
-    return bool(libc.mallopt(M_TRIM_THRESHOLD, 128 * 1024 * 1024))
 
 
 def connect(address: str, timeout: float):
@@ -243,7 +252,7 @@ def cluster_info(client, fingerprint: str) -> dict:
             f"{len(other)} worker(s) run other nsr code than this client (first: {other[0]}); install the same "
             "nsr commit, numpy and Python on every node"
         )
-    client.run(_tune_malloc)
+    client.run(tune_malloc)
     return {"workers": len(prints)}
 
 

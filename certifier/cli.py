@@ -254,8 +254,10 @@ def complete_verdict(code: int, record: dict) -> bool:
 def _work(model, manifest, json_path, junit_path, opts: Options, quiet: bool, debug: bool, record: dict) -> int:
     """Everything nsr-certify does, in the supervised child (case code runs only here)."""
     from cases.registry import strict_imports
+    from certifier.backends import tune_malloc
 
     strict_imports()
+    tune_malloc()
     console = make_console()
     return guarded(
         "nsr-certify",
