@@ -30,6 +30,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from certifier.rows import abs_sum
+
 U = 2.0**-53  # float64 unit roundoff
 TINY = 2.0**-1022  # an underflowing operation errs by at most this much
 LIB_ULPS = 128  # allowance for numpy's sin / cos / sqrt and one rounding around them, in ulps of the result
@@ -56,7 +58,7 @@ def _abs_sum(g: np.ndarray) -> np.ndarray:
     the values, and by a sequential sum from k = 11 (tests/test_closed_loop.py)."""
     k = g.shape[-1]
     with np.errstate(over="ignore", invalid="ignore"):
-        return np.nextafter(np.sum(np.abs(g), axis=-1) * (1.0 + _gamma(k + 1)), np.inf)
+        return np.nextafter(abs_sum(g) * (1.0 + _gamma(k + 1)), np.inf)
 
 
 class Form:

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 
+SHORT = 8  # up to this many columns a loop over them beats numpy's reduce (abs_sum; 3-6x at 5 columns)
+
 
 def row_max(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
@@ -35,4 +37,17 @@ def row_max_abs(*arrays: np.ndarray) -> np.ndarray:
         for j in range(cols.shape[1]):
             v = np.abs(cols[:, j])
             out = v if out is None else np.maximum(out, v, out=out)
+    return out
+
+
+def abs_sum(a: np.ndarray) -> np.ndarray:
+    """The sum of |a| over the last axis, in float64, in an order that depends on the number of columns
+    only (callers that need a bound of the exact sum allow for any order: ``certifier.affine``)."""
+    a = np.abs(np.asarray(a, dtype=np.float64))
+    k = a.shape[-1]
+    if k == 0 or k > SHORT:
+        return np.sum(a, axis=-1)
+    out = a[..., 0].copy()
+    for j in range(1, k):
+        out += a[..., j]
     return out
