@@ -91,30 +91,45 @@ def test_a_round_on_the_worker_pool_is_the_round_in_process(tmp_path, monkeypatc
 PAIR_A = str(Path(__file__).resolve().parents[1] / "examples" / "pair_a.py")
 
 
-def test_c2_failing_on_its_cells_width_gets_finer_initial_cells_and_the_export_carries_them(tmp_path):
-    """Pair A's guess: all 100 initial cells at its initial step 0.05 fail C2 for the cell's width (every
-    centre has a related witness). The trainer halves the initial step, keeps the witnesses, says so,
-    and the exported certificate's C2 (as nsr-certify builds it from the files) passes."""
+PENDULUM_B = str(Path(__file__).resolve().parents[1] / "examples" / "pair_pendulum_b.py")
+
+
+@pytest.mark.parametrize(
+    "case, cells, witnesses, wstep",
+    [
+        (PAIR_A, (100, 400), 100, 0.05),  # the witnesses kept on their step
+        (PENDULUM_B, (64, 256), 256, 0.025),  # a thinner relation: the witnesses on the finer step too
+    ],
+    ids=["pair_a", "pair_pendulum_b"],
+)
+def test_c2_failing_on_its_cells_width_gets_finer_initial_cells_and_the_export_carries_them(
+    tmp_path, case, cells, witnesses, wstep
+):
+    """The guesses of pair A and of the angle pair: every initial cell at the case's initial step 0.05
+    fails C2 for the cell's width (every centre has a related witness). The trainer halves the initial
+    step (pair A: keeping the witnesses; the angle pair: its witnesses at 0.05 are too far from the new
+    cells' centres, so on 0.025 too), says so, and the exported certificate's C2 (as nsr-certify builds
+    it from the files) passes."""
     from certifier.checks import check_c2
     from certifier.problem import build_problem
 
-    tr = _trainer(PAIR_A, {})
+    tr = _trainer(case, {})
     p, weights = tr.round_problem()
     c2 = check_c2(p, tr.cfg.chunk_size)
-    assert not c2.passed and c2.counts["failed"] == 100 and c2.counts["violated"] == 0
+    assert not c2.passed and c2.counts["failed"] == cells[0] and c2.counts["violated"] == 0
     said: list[str] = []
     tr.round_blocks = []  # C3 left out: this is about C2, which a round checks first
     rr = tr.certify_round(progress=said.append)
     assert rr.c2_failed == 0
-    assert tr.cfg.initial_step == 0.025 and tr.cfg.witness_step == 0.05
-    assert tr.cfg.sources["initial_step"] == "trainer" and len(tr.s0c) == 400 and tr.r0 == pytest.approx(0.0125)
+    assert tr.cfg.initial_step == 0.025 and tr.cfg.witness_step == wstep
+    assert tr.cfg.sources["initial_step"] == "trainer" and len(tr.s0c) == cells[1] and tr.r0 == pytest.approx(0.0125)
     assert len(said) == 1 and "initial_step 0.025 passes" in said[0]
     q, _ = tr.round_problem()
     res = check_c2(q, tr.cfg.chunk_size)  # the next round's problem has the finer cells
-    assert res.passed and res.counts["initial_cells"] == 400 and res.counts["witnesses"] == 100
+    assert res.passed and res.counts["initial_cells"] == cells[1] and res.counts["witnesses"] == witnesses
     model, manifest = export(tr, tr.pair, tmp_path, 0.0, weights=weights)
     grid = json.loads(manifest.read_text())["grid"]
-    assert (grid["initial_step"], grid["witnesses"]["step"]) == (0.025, 0.05)
+    assert (grid["initial_step"], grid["witnesses"]["step"]) == (0.025, wstep)
     loaded = load(model, manifest)
     m = loaded.manifest
     lp = build_problem(m, loaded.pair, loaded.z, loaded.k, p.Lz, p.LK, refine=True)

@@ -53,7 +53,7 @@ from trainer.nets import Net, PolytopeZ
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
 MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sample of blocks (never a PASS)
 INITIAL_HALVINGS = 3  # C2 failing only on its cells' width: initial_step / 2, / 4, / 8 are tried
-MAX_INITIAL_CELLS = 250_000  # ... while the initial cells stay below this many
+MAX_INITIAL_PAIRS = 20_000_000  # ... while C2's (initial cell, witness) pairs stay below this many
 BOX_ROOM = 0.05  # the box losses aim this far inside each margin (relative)
 BOX_BATCH = 1024  # counterexample boxes per step in the box losses (each costs 1 + 2d closed-loop steps)
 POOL_MIN_SECONDS = 10.0  # a round's remaining blocks go to a worker pool when they would take longer
@@ -199,32 +199,38 @@ class Trainer:
     def refine_initial(self, p: Problem, c2: CheckResult, say: Callable[[str], None]) -> tuple[Problem, CheckResult]:
         """C2 on finer initial cells, when that is what it lacks: every failing cell's centre has a related
         witness (none violated), so only the bound over the cell's width fails. The initial step is halved
-        (the witnesses stay) up to INITIAL_HALVINGS times while the cells stay under MAX_INITIAL_CELLS;
-        the first step on which C2 passes is kept for the rest of the run and the export, and said (its
-        source becomes "trainer"). C2 is cheap beside C3; a step on which it still fails is not kept."""
+        up to INITIAL_HALVINGS times while the (cell, witness) pairs stay under MAX_INITIAL_PAIRS; at each
+        step the witnesses are first kept, then put on the same finer step (a thin relation needs a
+        witness near every cell: the angle pair of examples/pair_pendulum_b.py). The first grid on which
+        C2 passes is kept for the rest of the run and the export, and said (its source becomes
+        "trainer"). C2 is cheap beside C3; a grid on which it still fails is not kept."""
         counts = c2.counts
         if c2.passed or counts["violated"] or counts["nonfinite"]:
             return p, c2
         cfg, step = self.cfg, self.cfg.initial_step
+        wstep = cfg.witness_step or cfg.initial_step
         for _ in range(INITIAL_HALVINGS):
             step /= 2
             grid = AxisGrid.over(self.s.initial, step)
-            if grid.size > MAX_INITIAL_CELLS:
-                break
-            q = dataclasses.replace(p, s0grid=grid, r0=grid.radius)
-            res = check_c2(q, cfg.chunk_size)
-            if res.passed:
+            for ws in dict.fromkeys((wstep, step)):  # the witnesses as they are, then as fine as the cells
+                W = AxisGrid.over(self.t.initial, ws).all_centres()
+                if grid.size * len(W) > MAX_INITIAL_PAIRS:
+                    continue
+                q = dataclasses.replace(p, s0grid=grid, r0=grid.radius, witnesses=W)
+                res = check_c2(q, cfg.chunk_size)
+                if not res.passed:
+                    continue
+                said = "witnesses unchanged" if ws == wstep else f"witness_step {ws:g}, {len(W):,} witnesses"
                 say(
                     f"  C2: {counts['failed']} of {counts['initial_cells']} initial cells failed at initial_step "
                     f"{cfg.initial_step:g} (their centres pass); initial_step {step:g} passes ({grid.size:,} cells, "
-                    f"witnesses unchanged): using it"
+                    f"{said}): using it"
                 )
-                if cfg.witness_step is None:
-                    cfg.witness_step = cfg.initial_step
-                cfg.initial_step = step
+                cfg.initial_step, cfg.witness_step = step, ws
                 cfg.sources["initial_step"] = "trainer"
-                cfg.sources.setdefault("witness_step", "built-in")
-                self.problem = dataclasses.replace(self.problem, s0grid=grid, r0=grid.radius)
+                cfg.sources["witness_step"] = "trainer" if ws != wstep else cfg.sources.get("witness_step", "built-in")
+                self.problem = dataclasses.replace(self.problem, s0grid=grid, r0=grid.radius, witnesses=W)
+                self.w = W
                 self._initial_cells()
                 return q, res
         return p, c2
