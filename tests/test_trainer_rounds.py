@@ -148,3 +148,31 @@ def test_c2_with_a_violated_centre_is_not_refined():
     said: list[str] = []
     q, res = tr.refine_initial(p, forged, said.append)
     assert q is p and res is forged and tr.cfg.initial_step == 0.05 and not said
+
+
+def test_a_broken_round_pool_writes_the_best_attempt_and_exits_4(tmp_path, monkeypatch):
+    """A round whose worker pool breaks (a worker that cannot start: nsr's code changed on disk during
+    the run, say) is not a crash with nothing written: the best attempt and a checkpoint are written,
+    the line says what failed, and the exit code is 4 (internal error)."""
+    from concurrent.futures.process import BrokenProcessPool
+
+    from click.testing import CliRunner
+
+    import certifier.backends as B
+    from trainer.cli import main
+
+    def broken(*a, **k):
+        raise BrokenProcessPool("A child process terminated abruptly")
+        yield  # a generator, as local_pool is
+
+    monkeypatch.setattr(B, "local_pool", broken)
+    monkeypatch.setattr(T, "POOL_MIN_SECONDS", 0.0)
+    config = tmp_path / "quick.toml"
+    config.write_text("chunk_size = 300\nround_every = 5\n")
+    out = tmp_path / "out"
+    args = ["demo", "--out", str(out), "--init", "random", "--config", str(config), "--max-rounds", "3"]
+    args += ["--state-step", "0.05", "--input-step", "0.05", "--initial-step", "0.05"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 4, res.output
+    assert "round failed: the round's worker pool failed" in res.output
+    assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()

@@ -273,6 +273,9 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool, t0: 
     )
     say(f"trained in {minutes:.1f} min; {state}. Wrote {model_path} and {manifest_path}")
     say(f"verdicts come from the certifier: nsr-certify {model_path} {manifest_path}")
+    if tr.failed:
+        console.print(f"nsr-train: internal error: {tr.failed}", markup=False)
+        return ExitCode.INTERNAL
     if tr.interrupted:
         raise getattr(tr, "stopped_by", KeyboardInterrupt)("the best attempt and a checkpoint are written")
     return ExitCode.OK if best is not None and best.passed else ExitCode.NEGATIVE

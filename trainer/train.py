@@ -30,6 +30,7 @@ import os
 import tempfile
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -110,6 +111,11 @@ def float32_network(net: Network) -> Network:
         else:
             layers.append(Relu())
     return Network(net.inputs, tuple(layers))
+
+
+class RoundFailed(RuntimeError):
+    """A round could not be checked (its worker pool broke): nsr-train writes the best attempt so far
+    and a checkpoint, then exits 4."""
 
 
 class Trainer:
@@ -556,9 +562,15 @@ class Trainer:
             model, manifest = export(self, self.pair, folder, 0.0, weights=weights)
             payload = payload_of(load(model, manifest), p)
             jobs = {i: (a, b, cfg.chunk_size, collect) for i, (a, b) in enumerate(rest, 1)}
-            for item in local_pool(payload, jobs, workers, deadline=deadline):
-                raise_if_stopped()
-                yield item
+            try:
+                for item in local_pool(payload, jobs, workers, deadline=deadline):
+                    raise_if_stopped()
+                    yield item
+            except BrokenProcessPool as exc:
+                raise RoundFailed(
+                    f"the round's worker pool failed ({exc}); a worker that could not start printed why above "
+                    "(nsr's code changed on disk since this run started, say)"
+                ) from None
 
     def restore_best(self) -> RoundResult | None:
         """The best round's networks (a copy: restarts may have changed the architecture)."""
@@ -722,6 +734,7 @@ def train(
     work_until = deadline - reserve
     tr = Trainer(cfg, pair)
     tr.interrupted = False
+    tr.failed = None
     say(
         f"T-cover: {tr.tcover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
         + (" (a sample of the cover)" if tr.cover_sampled else "")
@@ -768,6 +781,11 @@ def train(
                 say(f"  collapse: {why}; restarting from another guess")
                 tr.restart()
                 first = tr.guess is not None
+    except RoundFailed as exc:
+        tr.failed = str(exc)
+        say(f"round failed: {exc}; writing the best attempt so far and a checkpoint")
+        if checkpoint is not None:
+            tr.save(checkpoint)
     except (KeyboardInterrupt, Terminated) as exc:  # Ctrl-C, or SIGTERM (a CI job's timeout, a supervisor)
         tr.interrupted, tr.stopped_by = True, type(exc)
         say(
