@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import signal
 import sys
 from pathlib import Path
@@ -28,6 +30,16 @@ def build_linear(tmp_path, **bugs):
     from build_linear import build
 
     return build(tmp_path, **bugs)
+
+
+def write_model(folder: Path, data: bytes, manifest_from: Path | None = None) -> bytes:
+    """A planted model: ``data`` as folder/model.onnx, and folder/manifest.json (read from
+    ``manifest_from``, else from the folder) re-pinned to its sha256, so only the model differs."""
+    (folder / "model.onnx").write_bytes(data)
+    man = json.loads(((manifest_from or folder) / "manifest.json").read_text())
+    man["model"]["sha256"] = hashlib.sha256(data).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(man))
+    return data
 
 
 @pytest.fixture(autouse=True)

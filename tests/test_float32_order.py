@@ -10,7 +10,6 @@ that corner, and through nsr-certify, which must refuse it as bad input (exit 3,
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
+from conftest import write_model
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from onnx import helper, numpy_helper
@@ -71,12 +71,7 @@ def plant(folder: Path, form: str) -> bytes:
         g.node.insert(i + j, node)
     del g.initializer[:]
     g.initializer.extend(inits)
-    data = m.SerializeToString()
-    (folder / "model.onnx").write_bytes(data)
-    man = json.loads((folder / "manifest.json").read_text())
-    man["model"]["sha256"] = hashlib.sha256(data).hexdigest()
-    (folder / "manifest.json").write_text(json.dumps(man))
-    return data
+    return write_model(folder, m.SerializeToString())
 
 
 def certify(folder: Path):

@@ -18,7 +18,6 @@ before the repair: nsr accepted the file, and the first one got a false PASS).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import subprocess
@@ -29,6 +28,7 @@ import numpy as np
 import onnx
 import pytest
 from click.testing import CliRunner
+from conftest import write_model
 from onnx import helper, numpy_helper
 
 from certifier.cli import main
@@ -44,12 +44,7 @@ POINT = {"x": [[1.0, 0.0]], "x_hat": [[1.0]], "u_hat": [[0.0]]}
 
 
 def _write(folder: Path, m: onnx.ModelProto) -> bytes:
-    data = m.SerializeToString()
-    (folder / "model.onnx").write_bytes(data)
-    man = json.loads((LINEAR / "manifest.json").read_text())
-    man["model"]["sha256"] = hashlib.sha256(data).hexdigest()
-    (folder / "manifest.json").write_text(json.dumps(man))
-    return data
+    return write_model(folder, m.SerializeToString(), LINEAR)
 
 
 def plant_subnormal(folder: Path) -> bytes:
