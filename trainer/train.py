@@ -56,7 +56,7 @@ MAX_ROUND_PAIRS = 30_000_000  # in-process rounds on larger covers check a sampl
 INITIAL_HALVINGS = 3  # C2 failing only on its cells' width: initial_step / 2, / 4, / 8 are tried
 MAX_INITIAL_PAIRS = 20_000_000  # ... while C2's (initial cell, witness) pairs stay below this many
 BOX_ROOM = 0.05  # the box losses aim this far inside each margin (relative)
-BOX_BATCH = 1024  # counterexample boxes per step in the box losses (each costs 1 + 2d closed-loop steps)
+BOX_BATCH = 256  # counterexample boxes per step (each costs 1 + 2d closed-loop steps: 1024 doubled the demo's step)
 POOL_MIN_SECONDS = 10.0  # a round's remaining blocks go to a worker pool when they would take longer
 
 
