@@ -47,7 +47,7 @@ def test_an_affine_closed_loop_is_bounded_exactly(tr, monkeypatch):
         return out
 
     monkeypatch.setattr(T, "closed_loop_step", spy)
-    tr.box_losses(tr._t(c[None]), tr._t(h[None]))
+    tr.box_estimate(tr._t(c[None]), tr._t(h[None]))
     d = len(c)
     y = seen["y"].reshape(1 + 2 * d, n)[:, :]
     est_c, est_r = y[0], (np.abs(y[1 : 1 + d] - y[1 + d :]) / 2).sum(0)

@@ -47,6 +47,7 @@ from certifier.refine import split_weights
 from formats.errors import Terminated, raise_if_stopped
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
+from trainer.bounds import leaf_bounds
 from trainer.config import SettingError, TrainConfig
 from trainer.guess import LinearGuess, linear_guess
 from trainer.nets import Net, PolytopeZ
@@ -155,6 +156,7 @@ class Trainer:
         )
         self.tcover = self.problem.tcover
         self.k_rounding = self.problem.k_error
+        self.box_bound = self._box_bound()
         blocks = self.tcover.blocks(65536)
         order = (
             self.rng.permutation(len(blocks)) if self.tcover.candidates > MAX_TRAIN_CELLS else np.arange(len(blocks))
@@ -306,13 +308,61 @@ class Trainer:
         return self._t(b[:, :d]), self._t(b[:, d:])
 
     def box_losses(self, centre: torch.Tensor, half: torch.Tensor) -> dict[str, torch.Tensor]:
-        """C3's margins (b), (c), (d) over leaf boxes ``centre +- half``, bounded as the closed-loop level
-        bounds them, to first order: a quantity q over the box is q(c) +- sum_i |q(c + h_i e_i) -
-        q(c - h_i e_i)| / 2, exact where q is affine over the box (the closed loop through K, the
-        successors' outputs and z at the successors), so that a loss of zero is a leaf the certifier's
-        closed-loop level passes up to curvature and rounding. ``box`` is what is trained (per leaf the
-        smaller of "out of R" and "margins hold"); ``box_b``, ``box_c``, ``box_d`` are the margins' parts,
-        for the round lines. Exempt leaves (source successor box outside Xh) count nothing."""
+        """C3's margins (b), (c), (d) and the out test over leaf boxes ``centre +- half``, bounded as the
+        certifier's closed-loop level bounds them (``trainer.bounds``: K's linear relaxation over the box
+        as an affine form, the case's step on forms, z's relaxation over the successor form and over the
+        box), so that a box whose loss is zero is a leaf that level passes, with BOX_ROOM to spare for
+        the certifier's rounding. Per box the loss is the smaller of "out of R" and "margins hold";
+        ``box_b``, ``box_c``, ``box_d`` are the margins' parts, for the round lines. Exempt leaves (source
+        successor box off X_hat) count nothing. A case whose code affine arithmetic does not model gets
+        the first-order estimate (:meth:`box_estimate`) instead."""
+        if self.box_bound == "estimate":
+            return self.box_estimate(centre, half)
+        cfg = self.cfg
+        lb = leaf_bounds(self.z, self.k, self.t, self.s, centre, half, cfg.epsilon, cfg.delta, self.k_rounding)
+        room = BOX_ROOM * (cfg.epsilon - cfg.delta)
+        b = torch.relu(room - lb.mb)
+        c = torch.relu(room - lb.mc)
+        d_ = torch.relu(self.problem.z_error + room - lb.md)
+        out = torch.relu(lb.z_up + cfg.delta + room)
+        per_box = torch.minimum(out, 10 * (b + c) + d_)
+        finite = torch.isfinite(per_box) & torch.isfinite(b + c + d_)
+        if not bool(finite.all()):  # a box where the case's code has no enclosure: trained without it
+            keep = finite.detach()
+            return self.box_losses(centre[keep], half[keep]) if bool(keep.any()) else self._no_box_loss(centre)
+        w = (~lb.exempt).detach().double()
+        nact = w.sum().clamp(min=1.0)
+        per_box = per_box * w
+        return {
+            "box": per_box.sum() / nact,
+            "box_b": (b * w).sum() / nact,
+            "box_c": (c * w).sum() / nact,
+            "box_d": (d_ * w).sum() / nact,
+        }
+
+    def _no_box_loss(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        zero = like.sum() * 0
+        return dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
+
+    def _box_bound(self) -> str:
+        """"bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
+        else "estimate"."""
+        n, nh, m = self.t.n, self.s.n, self.s.m
+        c = np.r_[(self.t.states.low + self.t.states.high) / 2, (self.s.states.low + self.s.states.high) / 2]
+        c = np.r_[c, (self.s.inputs.low + self.s.inputs.high) / 2][None, :]
+        try:
+            with torch.no_grad():
+                lb = leaf_bounds(
+                    self.z, self.k, self.t, self.s, self._t(c), self._t(np.full((1, n + nh + m), 1e-3)), 0.1, 0.0, 0.0
+                )
+            return "bound" if bool(torch.isfinite(lb.mb).all()) else "estimate"
+        except Exception:  # noqa: BLE001 - any failure of the case's code on forms: the estimate
+            return "estimate"
+
+    def box_estimate(self, centre: torch.Tensor, half: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The box losses to first order, for cases whose code affine arithmetic does not model: a
+        quantity q over the box is q(c) +- sum_i |q(c + h_i e_i) - q(c - h_i e_i)| / 2, exact where q is
+        affine over the box; no curvature, relaxation or rounding terms, so a zero here is an estimate."""
         cfg, t, s = self.cfg, self.t, self.s
         n, nh = t.n, s.n
         B, d = centre.shape
@@ -404,8 +454,7 @@ class Trainer:
         zw = self.z(torch.cat([self._t(self.w_best), self._t(self.s0c)], 1))[:, 0]
         l_1 = torch.relu(m_z + Lz * self.r0 + dl - zw).mean()
         boxes = self._boxes()
-        zero = zc.sum() * 0
-        box = self.box_losses(*boxes) if boxes is not None else dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
+        box = self.box_losses(*boxes) if boxes is not None else self._no_box_loss(zc)
         return {"b": l_b, "c": l_c, "d": l_d, "match": l_match, "in": l_2, "out": l_4, "init": l_1, **box} | {
             "Lz": Lz,
             "LK": LK,
@@ -746,6 +795,14 @@ def train(
             f"the linear (Girard-Pappas) guess, lambda {tr.guess.lam:g}, {len(tr.guess.bounds)} relation faces"
             if tr.guess is not None
             else "random weights"
+        )
+    )
+    say(
+        "failing leaves train as boxes, "
+        + (
+            "bounded as nsr-certify's closed-loop level bounds them"
+            if tr.box_bound == "bound"
+            else "to first order (the case's code does not run on affine forms: an estimate)"
         )
     )
     if cfg.sources.get("target_box") == "trainer":
