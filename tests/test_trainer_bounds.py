@@ -25,6 +25,7 @@ from trainer.bounds import leaf_bounds  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+QUICK = {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05, "min_state_step": 0.0125, "min_input_step": 0.0125}
 CASES = ["demo", "pendulum", str(EXAMPLES / "pair_a.py"), str(EXAMPLES / "pair_msd.py")]
 
 
@@ -33,7 +34,8 @@ def setup(request):
     """A trainer on the case with its networks moved off the guess (so every ReLU relaxation and K's
     gap matter), the certifier's problem with the same networks in float64, and leaf boxes of every
     size down to a tenth of a root cell around cells of the cover."""
-    cfg = load_config(request.param, None, "default", {})
+    adaptive = {"min_state_step": 0.0025, "min_input_step": 0.0025} if request.param == "demo" else {}
+    cfg = load_config(request.param, None, "default", adaptive)
     tr = T.Trainer(cfg, cases.load(cfg.case, cfg.constants))
     torch.manual_seed(0)
     with torch.no_grad():
@@ -90,7 +92,7 @@ def test_the_box_bounds_enclose_the_closed_loop_at_points_of_each_box(setup):
 def test_a_case_whose_code_affine_arithmetic_does_not_model_trains_on_the_estimate(monkeypatch):
     """A target step using a function forms do not have (here ``xp.tanh``) gets the first-order estimate,
     said at the start; the trainer still runs its box losses."""
-    cfg = load_config("demo", None, "default", {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05})
+    cfg = load_config("demo", None, "default", QUICK)
     pair = cases.load(cfg.case, cfg.constants)
     step = pair.target.step_fn
 
@@ -112,7 +114,7 @@ def _mid(tr) -> np.ndarray:
 def test_a_box_the_case_has_no_enclosure_on_trains_without_it():
     """The demo's tanks take square roots: a box reaching x <= 0 has no enclosure (infinite remainder).
     Its loss is left out; the other boxes' losses stay finite and so do their gradients."""
-    cfg = load_config("demo", None, "default", {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05})
+    cfg = load_config("demo", None, "default", QUICK)
     tr = T.Trainer(cfg, cases.load(cfg.case, cfg.constants))
     assert tr.box_bound == "bound"
     c = np.r_[_mid(tr), np.zeros_like(_mid(tr))]
@@ -123,3 +125,13 @@ def test_a_box_the_case_has_no_enclosure_on_trains_without_it():
     assert all(torch.isfinite(p.grad).all() for p in [*tr.k.parameters(), *tr.z.parameters()] if p.grad is not None)
     alone = tr.box_losses(tr._t(c[:1]), tr._t(h[:1]))
     assert torch.allclose(L["box"], alone["box"])
+
+
+def test_on_the_uniform_grid_there_are_no_box_losses():
+    """Without minimum steps nsr-certify checks the uniform grid with the Lipschitz radii alone: the
+    closed-loop bounds decide nothing there, so the trainer does not spend steps on them (it says so)."""
+    cfg = load_config("demo", None, "default", {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05})
+    tr = T.Trainer(cfg, cases.load(cfg.case, cfg.constants))
+    assert tr.problem.refine is None and tr.box_bound == "off"
+    L = tr.box_losses(tr._t(_mid(tr)), tr._t(np.full((1, _mid(tr).shape[1]), 0.01)))
+    assert all(float(v) == 0.0 for v in L.values())

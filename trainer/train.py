@@ -316,6 +316,8 @@ class Trainer:
         ``box_b``, ``box_c``, ``box_d`` are the margins' parts, for the round lines. Exempt leaves (source
         successor box off X_hat) count nothing. A case whose code affine arithmetic does not model gets
         the first-order estimate (:meth:`box_estimate`) instead."""
+        if self.box_bound == "off":
+            return self._no_box_loss(centre)
         if self.box_bound == "estimate":
             return self.box_estimate(centre, half)
         cfg = self.cfg
@@ -346,7 +348,10 @@ class Trainer:
 
     def _box_bound(self) -> str:
         """"bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
-        else "estimate"."""
+        else "estimate"; "off" on the uniform grid (no minimum steps), which nsr-certify checks with the
+        Lipschitz radii alone: the centre losses (``losses``) already aim at those margins."""
+        if self.problem.refine is None:
+            return "off"
         n, nh, m = self.t.n, self.s.n, self.s.m
         c = np.r_[(self.t.states.low + self.t.states.high) / 2, (self.s.states.low + self.s.states.high) / 2]
         c = np.r_[c, (self.s.inputs.low + self.s.inputs.high) / 2][None, :]
@@ -798,12 +803,13 @@ def train(
         )
     )
     say(
-        "failing leaves train as boxes, "
-        + (
-            "bounded as nsr-certify's closed-loop level bounds them"
-            if tr.box_bound == "bound"
-            else "to first order (the case's code does not run on affine forms: an estimate)"
-        )
+        {
+            "bound": "failing leaves train as boxes, bounded as nsr-certify's closed-loop level bounds them",
+            "estimate": "failing leaves train as boxes, to first order (the case's code does not run on affine "
+            "forms: an estimate)",
+            "off": "uniform cells (no minimum steps): failing cells train at their centres with the Lipschitz "
+            "radii nsr-certify checks them with",
+        }[tr.box_bound]
     )
     if cfg.sources.get("target_box") == "trainer":
         say(
