@@ -25,7 +25,13 @@ from trainer.bounds import leaf_bounds  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-QUICK = {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05, "min_state_step": 0.0125, "min_input_step": 0.0125}
+QUICK = {
+    "state_step": 0.05,
+    "input_step": 0.05,
+    "initial_step": 0.05,
+    "min_state_step": 0.0125,
+    "min_input_step": 0.0125,
+}
 CASES = ["demo", "pendulum", str(EXAMPLES / "pair_a.py"), str(EXAMPLES / "pair_msd.py")]
 
 
@@ -76,7 +82,9 @@ def test_the_box_bounds_enclose_the_closed_loop_at_points_of_each_box(setup):
     pts = c[None] + rng.uniform(-1, 1, (64, *c.shape)) * hw[None]
     V = tr._t(pts.reshape(-1, c.shape[1]))
     with torch.no_grad():
-        _, y, yh = closed_loop_step(t, s, lambda a, b, u: tr.k(torch.cat([a, b, u], 1)), V[:, :n], V[:, n : n + nh], V[:, n + nh :], torch)
+        _, y, yh = closed_loop_step(
+            t, s, lambda a, b, u: tr.k(torch.cat([a, b, u], 1)), V[:, :n], V[:, n : n + nh], V[:, n + nh :], torch
+        )
         room = torch.minimum(y - tr._t(t.states.low), tr._t(t.states.high) - y).min(1).values - cfg.delta
         err = (t.output(y, torch) - s.output(yh, torch)).abs().max(1).values
         zs = tr.z(torch.cat([y, yh], 1))[:, 0] - cfg.delta
@@ -108,7 +116,9 @@ def test_a_case_whose_code_affine_arithmetic_does_not_model_trains_on_the_estima
 
 def _mid(tr) -> np.ndarray:
     t, s = tr.t, tr.s
-    return np.r_[(t.states.low + t.states.high) / 2, (s.states.low + s.states.high) / 2, (s.inputs.low + s.inputs.high) / 2][None]
+    return np.r_[
+        (t.states.low + t.states.high) / 2, (s.states.low + s.states.high) / 2, (s.inputs.low + s.inputs.high) / 2
+    ][None]
 
 
 def test_a_box_the_case_has_no_enclosure_on_trains_without_it():

@@ -347,7 +347,7 @@ class Trainer:
         return dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
 
     def _box_bound(self) -> str:
-        """"bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
+        """ "bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
         else "estimate"; "off" on the uniform grid (no minimum steps), which nsr-certify checks with the
         Lipschitz radii alone: the centre losses (``losses``) already aim at those margins."""
         if self.problem.refine is None:
