@@ -8,6 +8,7 @@ radius-free version already fails at a centre that is itself a genuine counterex
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -298,7 +299,13 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     """Every Xh0-cell has a witness x0 in X0 related to all of it.
 
     Initial cells are streamed by index in chunks; only counts, the minimum and the worst rows are
-    kept, so memory does not grow with the number of cells."""
+    kept, so memory does not grow with the number of cells. With adaptive initial cells
+    (``p.c2_levels`` > 0, the manifest's ``grid.min_initial_step``) a cell that fails only
+    inconclusively (its centre has a related witness) is replaced by its 2^n_hat children on the grid of
+    half the step, down to ``c2_levels`` halvings; each child is checked on its own, with its own best
+    witness. The children of a cell tile it exactly (the finer grid's cells, with its own widened
+    radius), so every point of Xh0 lies in a checked cell; each cell's outcome depends on the cell
+    alone, so the counts are the same for any chunk size."""
     res = CheckResult("C2", "initial: every source initial cell has a related witness", True)
     grid = p.s0grid
     n_cells = grid.size
@@ -306,52 +313,84 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     hw = p.target.output(W, np)
     wper = max(1, min(len(W), chunk))
     cper = max(1, chunk // wper)
-    counts = {"failed": 0, "violated": 0, "nonfinite": 0}
+    counts = {"failed": 0, "violated": 0, "nonfinite": 0, "split": 0, "leaves": 0, "evaluated": 0}
     lowest = np.inf
     worst: dict[str, list] = {}
+    nh = len(grid.counts)
+    offsets = np.stack(np.unravel_index(np.arange(2**nh), (2,) * nh), axis=-1)  # a cell's children
+    levels = int(p.c2_levels)
+
+    def visit(level: int, idx: np.ndarray) -> None:
+        """Check the cells ``idx`` (multi-indices on the grid of ``level`` halvings); split or count them."""
+        nonlocal lowest
+        g = grid if level == 0 else grid.finer(level)
+        q = p if level == 0 else dataclasses.replace(p, s0grid=g, r0=g.radius)
+        for s in range(0, len(idx), cper):
+            sub = idx[s : s + cper]
+            c = g.centres(sub)
+            best, best_w, centre_ok, exact, nf = best_witnesses(q, c, wper, hw)
+            counts["evaluated"] += len(c) * len(W)
+            failed = ~(best > 0) & ~exact
+            viol = failed & ~centre_ok
+            split = failed & ~viol & (level < levels)
+            if split.any():
+                counts["split"] += int(split.sum())
+                kids = (2 * sub[split][:, None, :] + offsets[None]).reshape(-1, nh)
+                visit(level + 1, kids)
+            final = ~split
+            counts["leaves"] += int(final.sum())
+            counts["nonfinite"] += nf
+            failed, viol = failed & final, viol & final
+            counts["failed"] += int(failed.sum())
+            counts["violated"] += int(viol.sum())
+            if final.any():
+                lowest = min(lowest, float(np.min(best[final])))
+            for group, mask in (("violated", viol), ("inconclusive", failed & ~viol), ("tightest", final)):
+                sel = np.nonzero(mask)[0]
+                # worst first, then by the cell's index (row-major, as the cells are numbered)
+                order = sel[np.lexsort((*sub[sel].T[::-1], best[sel]))[:WORST]]
+                rows = worst.setdefault(group, [])
+                rows.extend(
+                    {
+                        "key": (float(best[i]), level, tuple(int(a) for a in sub[i])),
+                        "centre": c[i].tolist(),
+                        "half_width": q.r0,
+                        "level": level,
+                        "best_witness": W[best_w[i]].tolist(),
+                        "margin": float(best[i]),
+                        "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
+                    }
+                    for i in order
+                )
+                worst[group] = sorted(rows, key=lambda r: r["key"])[:WORST]
+
     for s in range(0, n_cells, cper):
         ids = np.arange(s, min(s + cper, n_cells), dtype=np.int64)
-        c = grid.centres(np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
-        best, best_w, centre_ok, exact, nf = best_witnesses(p, c, wper, hw)
-        counts["nonfinite"] += nf
-        failed = ~(best > 0) & ~exact
-        viol = failed & ~centre_ok
-        counts["failed"] += int(failed.sum())
-        counts["violated"] += int(viol.sum())
-        if len(best):
-            lowest = min(lowest, float(np.min(best)))
-        for group, mask in (("violated", viol), ("inconclusive", failed & ~viol), ("tightest", np.ones(len(c), bool))):
-            sel = np.nonzero(mask)[0]
-            order = sel[np.lexsort((sel, best[sel]))[:WORST]]
-            rows = worst.setdefault(group, [])
-            rows.extend(
-                {
-                    "key": (float(best[i]), int(ids[i])),
-                    "centre": c[i].tolist(),
-                    "half_width": p.r0,
-                    "best_witness": W[best_w[i]].tolist(),
-                    "margin": float(best[i]),
-                    "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
-                }
-                for i in order
-            )
-            worst[group] = sorted(rows, key=lambda r: r["key"])[:WORST]
+        visit(0, np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
     for rows in worst.values():  # the kept failing rows' margins as terms (a few evaluations)
         for row in rows:
             if row["status"] != "pass" and np.isfinite(row["margin"]):
-                row["terms"] = initial_breakdown(p, np.array(row["centre"]), np.array(row["best_witness"]))
+                g = grid if row["level"] == 0 else grid.finer(row["level"])
+                q = p if row["level"] == 0 else dataclasses.replace(p, s0grid=g, r0=g.radius)
+                row["terms"] = initial_breakdown(q, np.array(row["centre"]), np.array(row["best_witness"]))
     res.counts = {
         "initial_cells": int(n_cells),
         "witnesses": int(len(W)),
-        "pairs": int(n_cells * len(W)),
+        "pairs": int(counts["evaluated"]),
         "failed": counts["failed"],
         "violated": counts["violated"],
         "inconclusive": counts["failed"] - counts["violated"],
         "nonfinite": counts["nonfinite"],
     }
+    if levels:
+        res.counts |= {"split": counts["split"], "leaves": counts["leaves"], "max_halvings": levels}
     res.margins = {"min_best_witness_margin": None if not np.isfinite(lowest) else lowest}
     res.worst = {
-        "initial": {g: [{k: v for k, v in r.items() if k != "key"} for r in rows] for g, rows in worst.items() if rows}
+        "initial": {
+            g: [{k: v for k, v in r.items() if k != "key" and (levels or k != "level")} for r in rows]
+            for g, rows in worst.items()
+            if rows
+        }
     }
     if counts["nonfinite"]:
         res.passed = False
@@ -360,8 +399,9 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
         )
     if counts["failed"]:
         res.passed = False
+        cells = f"{n_cells} source initial cells" if not levels else f"{counts['leaves']} source initial cells (after splitting)"
         res.reasons.append(
-            f"{counts['failed']} of {n_cells} source initial cells have no witness related to the whole cell "
+            f"{counts['failed']} of {cells} have no witness related to the whole cell "
             f"({counts['violated']} violated: no witness relates even the centre)"
         )
     return res

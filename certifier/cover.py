@@ -51,6 +51,11 @@ class AxisGrid:
     def centres(self, idx: np.ndarray) -> np.ndarray:
         return self.low + (idx + 0.5) * self.steps
 
+    def finer(self, level: int) -> AxisGrid:
+        """The grid of ``level`` halvings of every step: cell i of this grid is exactly the union of the
+        finer cells 2^level i + j, 0 <= j < 2^level per dimension (steps / 2^level is exact in binary)."""
+        return AxisGrid(self.low, self.steps / 2.0**level, self.counts * 2**level)
+
     def all_centres(self) -> np.ndarray:
         idx = np.stack(np.unravel_index(np.arange(self.size), tuple(self.counts)), axis=-1)
         return self.centres(idx)

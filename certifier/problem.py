@@ -19,6 +19,7 @@ from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
 from certifier.refine import Refinement, split_weights
 from certifier.rounding import Rounding, network_rounding
+from formats.manifest import MAX_LEVELS
 from formats.network import Network
 
 
@@ -43,6 +44,7 @@ class Problem:
     witnesses: np.ndarray
     rounding: Rounding
     refine: Refinement | None = None  # adaptive cells (None: the uniform grid, as in spec v1.1)
+    c2_levels: int = 0  # adaptive initial cells: C2 may halve an initial cell this many times (spec v1.5)
 
     @property
     def z_error(self) -> float:
@@ -69,15 +71,25 @@ class Problem:
         witness_points=None,
         min_state_step: float | None = None,
         min_input_step: float | None = None,
+        min_initial_step: float | None = None,
     ) -> Problem:
         """The covers of the spec for these systems and steps (used by the certifier and the trainer),
         and the networks' rounding bounds on the boxes the checks use (FormatError when out of range).
         With a minimum step, C3 refines the root cells adaptively (weights 1 until measured)."""
         from formats.manifest import Grid
 
-        grid = Grid(state_step, input_step, initial_step, witness_step, witness_points, min_state_step, min_input_step)
+        grid = Grid(
+            state_step,
+            input_step,
+            initial_step,
+            witness_step,
+            witness_points,
+            min_state_step,
+            min_input_step,
+            min_initial_step=min_initial_step,
+        )
         grids = Grids.over(target.states, source.states, source.inputs, source.initial, target.initial, grid)
-        adaptive = min_state_step is not None or min_input_step is not None
+        adaptive = min_state_step is not None or min_input_step is not None or min_initial_step is not None
         return Problem.on(target, source, z, k, Lz, LK, eps, delta, grids, state_step, grid if adaptive else None)
 
     @staticmethod
@@ -119,6 +131,7 @@ class Problem:
             witnesses=grids.witnesses(),
             rounding=network_rounding(z, k, target, source, _source_reach(source, tcover.r, grids.rho, delta)),
             refine=refine,
+            c2_levels=0 if refine_grid is None else initial_levels(grids.initial, refine_grid.min_initial_step),
         )
         return p if refine is None else dataclasses.replace(p, refine=refine.for_problem(p))
 
@@ -135,6 +148,16 @@ class Problem:
     def interface(self, x: np.ndarray, xh: np.ndarray, uh: np.ndarray) -> np.ndarray:
         """K in float64, as the checks evaluate it."""
         return self.k.forward(np.concatenate([x, xh, uh], axis=1))
+
+
+def initial_levels(grid: AxisGrid, min_step: float | None) -> int:
+    """How many times C2 may halve the initial cells: while the widest step stays at least ``min_step``."""
+    if min_step is None:
+        return 0
+    widest, levels = float(np.max(grid.steps)), 0
+    while levels < MAX_LEVELS and widest / 2.0 ** (levels + 1) >= min_step:
+        levels += 1
+    return levels
 
 
 def _source_reach(source: System, r: float, rho: float, delta: float) -> float:

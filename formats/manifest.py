@@ -58,6 +58,8 @@ class Grid:
     min_state_step: float | None = None
     min_input_step: float | None = None
     split_weights: tuple[float, ...] | None = None
+    # Adaptive initial cells (format 1.3): the narrowest C2 may split an initial cell into. None: no split.
+    min_initial_step: float | None = None
 
     @property
     def finest_state_step(self) -> float:
@@ -79,7 +81,7 @@ class Grid:
             "initial_step": self.initial_step,
             "witnesses": w,
         }
-        for key in ("min_state_step", "min_input_step"):
+        for key in ("min_state_step", "min_input_step", "min_initial_step"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         if self.split_weights is not None:
@@ -238,6 +240,7 @@ def _check_steps(file: str, m: Manifest) -> None:
     for key, fine, coarse in (
         ("grid.min_state_step", g.min_state_step, g.state_step),
         ("grid.min_input_step", g.min_input_step, g.input_step),
+        ("grid.min_initial_step", g.min_initial_step, g.initial_step),
     ):
         if fine is None:
             continue
@@ -255,6 +258,7 @@ def _check_steps(file: str, m: Manifest) -> None:
     steps = [
         ("grid.min_state_step", g.min_state_step, [("systems.target.states", m.target.states)]),
         ("grid.min_input_step", g.min_input_step, [("systems.source.inputs", m.source.inputs)]),
+        ("grid.min_initial_step", g.min_initial_step, [("systems.source.initial", m.source.initial)]),
         (
             "grid.state_step",
             g.state_step,
@@ -362,6 +366,7 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
             min_state_step=grid.number("min_state_step", positive=True, optional=True),
             min_input_step=grid.number("min_input_step", positive=True, optional=True),
             split_weights=_weights(grid),
+            min_initial_step=grid.number("min_initial_step", positive=True, optional=True),
         ),
         model_sha256=_hex(model, "sha256"),
         model_file=model.string("file", optional=True) or "model.onnx",

@@ -78,6 +78,12 @@ def _default(key: str, text: str) -> str:
     help=_default("min_input_step", "Adaptive cells: split input cells down to this (none: no splitting)."),
 )
 @click.option(
+    "--min-initial-step",
+    type=float,
+    default=None,
+    help=_default("min_initial_step", "Adaptive initial cells: C2 splits initial cells down to this (none: no splitting)."),
+)
+@click.option(
     "--source-box",
     default=None,
     metavar="H|LO:HI,...",
@@ -140,6 +146,7 @@ def main(
     initial_step,
     min_state_step,
     min_input_step,
+    min_initial_step,
     source_box,
     target_box,
     init,
@@ -166,6 +173,7 @@ def main(
         initial_step=initial_step,
         min_state_step=min_state_step,
         min_input_step=min_input_step,
+        min_initial_step=min_initial_step,
         source_box=source_box,
         target_box=target_box,
         init=init,

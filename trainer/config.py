@@ -37,6 +37,8 @@ class TrainConfig:
     witness_step: float | None = None
     min_state_step: float | None = None  # adaptive cells: the certifier may split root cells down to these
     min_input_step: float | None = None
+    # Adaptive initial cells: C2 may halve an initial cell that fails only for its width down to this.
+    min_initial_step: float | None = None
     # The source box to certify, [[low, high], ...] per source state (None: the case's own Xh). The
     # source's initial set is cut to it; the claim (the manifest's boxes) names the box certified.
     source_box: list[list[float]] | None = None
@@ -200,7 +202,7 @@ def load_config(case: str | None, config_file: str | None, preset: str, override
         cfg.target_box = cfg.target_box * pair.target.n
     object.__setattr__(cfg, "_sources", sources)
     origin = config_file or "flags"
-    for key in ("min_state_step", "min_input_step", "witness_step"):
+    for key in ("min_state_step", "min_input_step", "min_initial_step", "witness_step"):
         val = getattr(cfg, key)
         if val is not None and (isinstance(val, bool) or not isinstance(val, (int, float)) or not val > 0):
             raise SettingError(f"{key} must be a number > 0, got {val!r}")
@@ -222,6 +224,7 @@ def describe(cfg: TrainConfig) -> list[str]:
         "witness_step",
         "min_state_step",
         "min_input_step",
+        "min_initial_step",
         "source_box",
         "target_box",
         "eta",

@@ -45,6 +45,7 @@ def export(
             min_state_step=cfg.min_state_step,
             min_input_step=cfg.min_input_step,
             split_weights=weights,
+            min_initial_step=cfg.min_initial_step,
         ),
         training={
             "eta": cfg.eta,

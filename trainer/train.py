@@ -42,7 +42,7 @@ from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds import lipschitz_bounds
 from certifier.checks import CheckResult, c3_block, check_c2, finest_radii
 from certifier.cover import AxisGrid
-from certifier.problem import Problem, block_cells
+from certifier.problem import Problem, block_cells, initial_levels
 from certifier.refine import split_weights
 from formats.errors import Terminated, raise_if_stopped
 from formats.files import write_bytes_atomic
@@ -153,6 +153,7 @@ class Trainer:
             cfg.witness_step or cfg.initial_step,
             min_state_step=cfg.min_state_step,
             min_input_step=cfg.min_input_step,
+            min_initial_step=cfg.min_initial_step,
         )
         self.tcover = self.problem.tcover
         self.k_rounding = self.problem.k_error
@@ -220,11 +221,12 @@ class Trainer:
         for _ in range(INITIAL_HALVINGS):
             step /= 2
             grid = AxisGrid.over(self.s.initial, step)
+            levels = initial_levels(grid, cfg.min_initial_step) if p.refine is not None else 0
             for ws in dict.fromkeys((wstep, step)):  # the witnesses as they are, then as fine as the cells
                 W = AxisGrid.over(self.t.initial, ws).all_centres()
                 if grid.size * len(W) > MAX_INITIAL_PAIRS:
                     continue
-                q = dataclasses.replace(p, s0grid=grid, r0=grid.radius, witnesses=W)
+                q = dataclasses.replace(p, s0grid=grid, r0=grid.radius, witnesses=W, c2_levels=levels)
                 res = check_c2(q, cfg.chunk_size)
                 if not res.passed:
                     continue
@@ -237,7 +239,9 @@ class Trainer:
                 cfg.initial_step, cfg.witness_step = step, ws
                 cfg.sources["initial_step"] = "trainer"
                 cfg.sources["witness_step"] = "trainer" if ws != wstep else cfg.sources.get("witness_step", "built-in")
-                self.problem = dataclasses.replace(self.problem, s0grid=grid, r0=grid.radius, witnesses=W)
+                self.problem = dataclasses.replace(
+                    self.problem, s0grid=grid, r0=grid.radius, witnesses=W, c2_levels=levels
+                )
                 self.w = W
                 self._initial_cells()
                 return q, res

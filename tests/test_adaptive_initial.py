@@ -1,0 +1,134 @@
+"""Adaptive initial cells (spec v1.5, manifest grid.min_initial_step; issue 19 item 4): C2 halves an
+initial cell that fails only for its width, and the children tile it, so a claim false inside a cell
+still fails, and the counts do not depend on the chunk size."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import cases
+import certifier.checks as C
+from cases.linear import reference_networks
+from certifier.cover import AxisGrid
+from certifier.bounds import lipschitz_bounds
+from certifier.load import load
+from certifier.problem import initial_levels, plan
+from formats.certificate import write_certificate
+from formats.errors import FormatError
+from formats.manifest import Grid, read_manifest
+from formats.network import mlp
+
+
+def _problem(paths, refine: bool = True):
+    """The problem nsr-certify builds from the files (C2 alone is checked here: C3 would take minutes)."""
+    loaded = load(*paths)
+    return plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), refine)
+
+
+def _c2(paths, refine: bool = True, chunk: int = 16384):
+    return C.check_c2(_problem(paths, refine), chunk)
+
+
+def _linear(tmp_path, initial_step: float, min_initial_step: float | None, z=None):
+    pair = cases.load("linear")
+    z0, k = reference_networks()
+    grid = Grid(0.04, 0.04, initial_step, witness_step=0.02, min_initial_step=min_initial_step)
+    return write_certificate(tmp_path, pair, z0 if z is None else z, k, epsilon=0.1, grid=grid)
+
+
+def test_initial_cells_failing_for_their_width_pass_when_they_may_split(tmp_path):
+    """The linear pair's reference certificate with initial cells of width 0.2: every cell fails C2 for
+    its width (its centre has a related witness). With min_initial_step 0.0125 each is halved once and
+    both halves pass; with splitting off (``--refine off``) or no minimum step it still fails."""
+    coarse = _c2(_linear(tmp_path / "a", 0.2, None))
+    assert coarse.passed is False and coarse.counts["failed"] == 5 and coarse.counts["violated"] == 0
+    paths = _linear(tmp_path / "b", 0.2, 0.0125)
+    assert json.loads(paths[1].read_text())["grid"]["min_initial_step"] == 0.0125
+    fine = _c2(paths)
+    assert fine.passed is True
+    assert fine.counts | {"pairs": 0} == {
+        "initial_cells": 5,
+        "witnesses": 3000,
+        "pairs": 0,
+        "failed": 0,
+        "violated": 0,
+        "inconclusive": 0,
+        "nonfinite": 0,
+        "split": 5,
+        "leaves": 10,
+        "max_halvings": 4,
+    }
+    assert fine.counts["pairs"] == 15 * 3000  # the five cells and their ten children
+    assert _c2(paths, refine=False).passed is False
+
+
+def _tent_z(b: float, w: float = 1e-3, a: float = 1.5):
+    """z = 0.7 - |x_hat-ish face| - a tent(x_hat; b, w): below 0 for every witness on (b - w, b + w)."""
+    W1 = np.array([[0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
+    b1 = np.array([0, 0, -b + w, -b, -b - w])
+    W2 = np.array([[-1.0, -1.0, -a / w, 2 * a / w, -a / w]])
+    return mlp([(W1, b1), (W2, np.array([0.7]))], ("x", "x_hat"))
+
+
+@pytest.mark.parametrize("b", [-0.5 + 0.02 * 7 + 0.004, 0.1234567, -0.0003])
+def test_a_claim_false_inside_an_initial_cell_fails_however_finely_it_is_split(tmp_path, b):
+    """z dips below 0 for every witness on a 2e-3 interval around b, inside an initial cell and away from
+    its grid points: claim 1 is false. Split down to 1/16 of the step, the children still tile their
+    parent, so the child holding the dip fails (violated when its centre is in the dip)."""
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(b))
+    c2 = _c2(paths)
+    assert c2.passed is False and c2.counts["failed"] >= 1 and c2.counts["max_halvings"] == 4
+    worst = c2.worst["initial"]
+    rows = worst.get("violated", []) + worst.get("inconclusive", [])
+    assert any(abs(r["centre"][0] - b) <= r["half_width"] + 1e-12 for r in rows)
+
+
+def test_children_that_do_not_tile_their_parent_are_caught(tmp_path, monkeypatch):
+    """Planted: the finer grid a quarter of the width instead of half (the children then cover only the
+    low half of each parent): the dip at the upper part of a cell is never looked at and C2 passes. The
+    test above exists to catch exactly this."""
+    b = -0.5 + 0.02 * 7 + 0.015  # in the upper half of the 8th cell
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(b))
+    assert _c2(paths).passed is False
+    real = AxisGrid.finer
+    monkeypatch.setattr(AxisGrid, "finer", lambda g, level: dataclasses.replace(real(g, level + 1), counts=real(g, level).counts))
+    assert _c2(paths).passed is True
+
+
+def test_violated_cells_are_never_split_and_counts_do_not_depend_on_the_chunk(tmp_path):
+    """A cell whose centre no witness relates is a counterexample: it is final at level 0. Every count
+    and margin is the same for any chunk size."""
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.01))  # the dip on a centre
+    p = _problem(paths)
+    assert p.c2_levels == 4
+    results = [C.check_c2(p, chunk) for chunk in (3000, 7001, 1 << 16)]
+    for r in results[1:]:
+        assert r.counts == results[0].counts and r.margins == results[0].margins and r.worst == results[0].worst
+    viol = results[0].worst["initial"]["violated"]
+    assert viol and all(r["level"] == 0 for r in viol)
+
+
+def test_min_initial_step_is_validated(tmp_path):
+    paths = _linear(tmp_path, 0.02, 0.01)
+    doc = json.loads(paths[1].read_text())
+    for bad, msg in ((0.04, "above the root step"), (-1.0, "must be > 0"), (0.02 / 2**31, "2**30")):
+        doc["grid"]["min_initial_step"] = bad
+        paths[1].write_text(json.dumps(doc))
+        with pytest.raises(FormatError) as err:
+            read_manifest(paths[1])
+        assert "grid.min_initial_step" in str(err.value) and msg in str(err.value)
+
+
+def test_the_levels_are_the_halvings_that_keep_the_step_at_least_the_minimum():
+    g = AxisGrid(np.array([0.0, 0.0]), np.array([0.1, 0.05]), np.array([10, 20]))
+    assert initial_levels(g, None) == 0
+    assert initial_levels(g, 0.1) == 0
+    assert initial_levels(g, 0.05) == 1
+    assert initial_levels(g, 0.0125) == 3
+    assert initial_levels(g, 0.0124) == 3
+    f = g.finer(2)
+    assert np.array_equal(f.steps, g.steps / 4) and np.array_equal(f.counts, g.counts * 4)
