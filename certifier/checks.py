@@ -399,7 +399,11 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
         )
     if counts["failed"]:
         res.passed = False
-        cells = f"{n_cells} source initial cells" if not levels else f"{counts['leaves']} source initial cells (after splitting)"
+        cells = (
+            f"{n_cells} source initial cells"
+            if not levels
+            else f"{counts['leaves']} source initial cells (after splitting)"
+        )
         res.reasons.append(
             f"{counts['failed']} of {cells} have no witness related to the whole cell "
             f"({counts['violated']} violated: no witness relates even the centre)"

@@ -51,10 +51,20 @@ class AxisGrid:
     def centres(self, idx: np.ndarray) -> np.ndarray:
         return self.low + (idx + 0.5) * self.steps
 
+    def split_dims(self) -> np.ndarray:
+        """The dimensions a finer grid halves: those of positive width (a zero-width one stays one cell)."""
+        return self.steps > 0
+
     def finer(self, level: int) -> AxisGrid:
-        """The grid of ``level`` halvings of every step: cell i of this grid is exactly the union of the
-        finer cells 2^level i + j, 0 <= j < 2^level per dimension (steps / 2^level is exact in binary)."""
-        return AxisGrid(self.low, self.steps / 2.0**level, self.counts * 2**level)
+        """The grid of ``level`` halvings of every positive step: cell i of this grid is exactly the union
+        of the finer cells 2^level i + j, 0 <= j < 2^level along each halved dimension. Exact in binary
+        while the steps stay normal floats, which ``formats.manifest.MIN_STEP`` (checked on every
+        manifest step and box) and ``certifier.problem.initial_levels`` keep them."""
+        div = np.where(self.split_dims(), 2.0**level, 1.0)
+        out = AxisGrid(self.low, self.steps / div, self.counts * div.astype(np.int64))
+        if not np.array_equal(out.steps * div, self.steps):
+            raise ValueError("a finer grid's steps are not exact (subnormal widths)")
+        return out
 
     def all_centres(self) -> np.ndarray:
         idx = np.stack(np.unravel_index(np.arange(self.size), tuple(self.counts)), axis=-1)

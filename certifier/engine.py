@@ -318,6 +318,14 @@ def run(
             f"adaptive cells: at most {cost['pairs_upper_bound']:,} root (cell, input) pairs, each split at most "
             f"{depth} times: {cost['worst_case_leaves']:,} leaves in the worst case at the minimum size"
         )
+    if p.c2_levels:
+        k = int(p.s0grid.split_dims().sum())
+        cost["initial_max_halvings"] = p.c2_levels
+        cost["initial_worst_case_pairs"] = cost["initial_pairs"] * sum(2 ** (k * lv) for lv in range(p.c2_levels + 1))
+        say(
+            f"adaptive initial cells: {cost['initial_pairs']:,} root (initial cell, witness) pairs, each cell halved "
+            f"at most {p.c2_levels} times: {cost['initial_worst_case_pairs']:,} pairs in the worst case"
+        )
     out.crosscheck = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
     out.cost = cost
     out.covers = {

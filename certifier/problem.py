@@ -19,7 +19,7 @@ from certifier.cover import AxisGrid, Grids, TCover
 from certifier.load import Loaded, with_spec
 from certifier.refine import Refinement, split_weights
 from certifier.rounding import Rounding, network_rounding
-from formats.manifest import MAX_LEVELS
+from formats.manifest import MAX_LEVELS, MIN_STEP
 from formats.network import Network
 
 
@@ -151,11 +151,16 @@ class Problem:
 
 
 def initial_levels(grid: AxisGrid, min_step: float | None) -> int:
-    """How many times C2 may halve the initial cells: while the widest step stays at least ``min_step``."""
-    if min_step is None:
+    """How many times C2 may halve the initial cells: while the widest step stays at least ``min_step``
+    and every halved step stays at least ``MIN_STEP`` (a normal float with room: the children then tile
+    their parent exactly)."""
+    along = grid.split_dims()
+    if min_step is None or not np.any(along):
         return 0
-    widest, levels = float(np.max(grid.steps)), 0
-    while levels < MAX_LEVELS and widest / 2.0 ** (levels + 1) >= min_step:
+    widest, narrowest, levels = float(np.max(grid.steps)), float(np.min(grid.steps[along])), 0
+    while (
+        levels < MAX_LEVELS and widest / 2.0 ** (levels + 1) >= min_step and narrowest / 2.0 ** (levels + 1) >= MIN_STEP
+    ):
         levels += 1
     return levels
 

@@ -232,6 +232,10 @@ def _weights(grid: _Fields) -> tuple[float, ...] | None:
 
 
 MAX_LEVELS = 30  # halvings of a root cell along one dimension, at most
+# The narrowest step or box width nsr grids: every cell width derived from it (a box width over a cell
+# count, halved up to MAX_LEVELS times) stays a normal float64 with 2^53 to spare, so halving is exact
+# and a centre's rounding is relative (subnormal widths broke the tiling of adaptive initial cells).
+MIN_STEP = 2.0**-900
 
 
 def _check_steps(file: str, m: Manifest) -> None:
@@ -271,8 +275,14 @@ def _check_steps(file: str, m: Manifest) -> None:
     for field_, step, boxes in steps:
         if step is None:
             continue
+        if step < MIN_STEP:
+            raise FormatError(file, field_, f"= {step!r} is below 2**-900 (cells that narrow are not gridded exactly)")
         for name, box in boxes:
             for i, width in enumerate((box.high - box.low).tolist()):
+                if 0 < width < MIN_STEP:
+                    raise FormatError(
+                        file, f"{name}", f"coordinate {i} has width {width!r}, positive and below 2**-900"
+                    )
                 cells = math.ceil(width / step) if width / step < float(MAX_CELLS_PER_DIMENSION) else None
                 if cells is None:
                     raise FormatError(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,14 +14,16 @@ import pytest
 import cases
 import certifier.checks as C
 from cases.linear import reference_networks
-from certifier.cover import AxisGrid
 from certifier.bounds import lipschitz_bounds
+from certifier.cover import AxisGrid
 from certifier.load import load
 from certifier.problem import initial_levels, plan
 from formats.certificate import write_certificate
 from formats.errors import FormatError
 from formats.manifest import Grid, read_manifest
 from formats.network import mlp
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _problem(paths, refine: bool = True):
@@ -95,7 +98,9 @@ def test_children_that_do_not_tile_their_parent_are_caught(tmp_path, monkeypatch
     paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(b))
     assert _c2(paths).passed is False
     real = AxisGrid.finer
-    monkeypatch.setattr(AxisGrid, "finer", lambda g, level: dataclasses.replace(real(g, level + 1), counts=real(g, level).counts))
+    monkeypatch.setattr(
+        AxisGrid, "finer", lambda g, level: dataclasses.replace(real(g, level + 1), counts=real(g, level).counts)
+    )
     assert _c2(paths).passed is True
 
 
@@ -132,3 +137,92 @@ def test_the_levels_are_the_halvings_that_keep_the_step_at_least_the_minimum():
     assert initial_levels(g, 0.0124) == 3
     f = g.finer(2)
     assert np.array_equal(f.steps, g.steps / 4) and np.array_equal(f.counts, g.counts * 4)
+
+
+def _pendulum_problem(z, step: float, min_step: float):
+    """The shipped pendulum certificate's problem (2-D source) with another z and initial grid."""
+    loaded = load(EXAMPLES / "pendulum" / "model.onnx", EXAMPLES / "pendulum" / "manifest.json")
+    p0 = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
+    p = p0.with_networks(z, p0.k, lipschitz_bounds(z).used, p0.LK)
+    g = AxisGrid.over(p.source.initial, step)
+    return dataclasses.replace(p, s0grid=g, r0=g.radius, c2_levels=initial_levels(g, min_step))
+
+
+def _bump_z(n: int, nh: int, b, w: float = 2e-3, dip: bool = True):
+    """z = 0.7 - 2 relu(1 - |x_hat - b|_1 / w): below 0 for every witness on a small diamond around b."""
+    W1, b1 = np.zeros((2 * nh, n + nh)), np.zeros(2 * nh)
+    for d in range(nh):
+        W1[2 * d, n + d], b1[2 * d] = 1.0, -b[d]
+        W1[2 * d + 1, n + d], b1[2 * d + 1] = -1.0, b[d]
+    W2, b2 = -np.ones((1, 2 * nh)) / w, np.array([1.0])
+    W3, b3 = np.array([[-2.0 if dip else 0.0]]), np.array([0.7])
+    return mlp([(W1, b1), (W2, b2), (W3, b3)], ("x", "x_hat"))
+
+
+@pytest.mark.parametrize("b", [(-0.0877, 0.0371), (0.0511, -0.0499), (0.19, 0.19)])
+def test_a_dip_in_two_dimensions_fails_and_without_it_the_split_cells_pass(b):
+    """In 2-D (the pendulum's source): with no dip the coarse cells (0.1) fail for their width and pass
+    split; a dip anywhere, away from every grid point, fails C2 at every chunk size with equal counts."""
+    n, nh = 2, 2
+    clean = _pendulum_problem(_bump_z(n, nh, (0.0, 0.0), dip=False), 0.1, 0.1 / 8)
+    assert clean.c2_levels == 3
+    r = C.check_c2(clean, 1 << 16)
+    assert r.passed and r.counts["split"] > 0
+    q = _pendulum_problem(_bump_z(n, nh, b), 0.1, 0.1 / 8)
+    rs = [C.check_c2(q, chunk) for chunk in (400, 1 << 16)]
+    assert rs[0].passed is False and rs[0].counts["failed"] >= 1
+    assert rs[0].counts == rs[1].counts and rs[0].worst == rs[1].worst
+
+
+def test_a_non_finite_evaluation_fails_c2_even_when_the_split_children_pass(tmp_path, monkeypatch):
+    """NaN or inf at some (child centre, witness) evaluations: the children may still find a finite
+    witness and pass, but the check fails on the non-finite count, as without splitting."""
+    from certifier.problem import Problem
+
+    paths = _linear(tmp_path, 0.2, 0.0125)
+    p = _problem(paths)
+    assert C.check_c2(p, 1 << 16).passed
+    real = Problem.zval
+    for bad in (np.nan, np.inf):
+
+        def zval(self, x, xh, bad=bad):
+            out = real(self, x, xh).copy()
+            out[(np.abs(xh[:, 0] - 0.05) < 1e-9) & (np.arange(len(out)) % 2 == 0)] = bad  # a child's centre
+            return out
+
+        monkeypatch.setattr(Problem, "zval", zval)
+        r = C.check_c2(p, 1 << 16)
+        assert r.passed is False and r.counts["nonfinite"] > 0 and r.counts["split"] > 0
+
+
+def test_subnormal_steps_and_widths_are_refused(tmp_path):
+    """Halving a subnormal step is not exact, and the children of such a cell did not tile it (a hostile
+    review found a false C2 PASS with X_hat0 of width 1e-307): steps and positive box widths below
+    2**-900 are bad input."""
+    paths = _linear(tmp_path, 0.02, 0.01)
+    doc = json.loads(paths[1].read_text())
+    for key, grid in (
+        ("min_initial_step", {"initial_step": 2e-300, "min_initial_step": 1e-300}),
+        ("initial_step", {"initial_step": 1e-300, "min_initial_step": None}),
+    ):
+        bad = json.loads(json.dumps(doc))
+        bad["grid"].update(grid)
+        bad["grid"] = {k: v for k, v in bad["grid"].items() if v is not None}
+        paths[1].write_text(json.dumps(bad))
+        with pytest.raises(FormatError) as err:
+            read_manifest(paths[1])
+        assert f"grid.{key}" in str(err.value) and "2**-900" in str(err.value)
+    bad = json.loads(json.dumps(doc))
+    bad["systems"]["source"]["initial"] = {"low": [0.0], "high": [1e-307]}
+    paths[1].write_text(json.dumps(bad))
+    with pytest.raises(FormatError) as err:
+        read_manifest(paths[1])
+    assert "systems.source.initial" in str(err.value) and "2**-900" in str(err.value)
+
+
+def test_a_zero_width_dimension_is_not_split():
+    """X_hat0 of width 0 along a dimension: the finer grid keeps one cell there, so no child repeats."""
+    g = AxisGrid(np.array([-0.2, 0.0]), np.array([0.1, 0.0]), np.array([4, 1]))
+    f = g.finer(3)
+    assert np.array_equal(f.counts, [32, 1]) and np.array_equal(f.steps, [0.1 / 8, 0.0])
+    assert initial_levels(g, 0.1 / 8) == 3

@@ -176,3 +176,26 @@ def test_a_broken_round_pool_writes_the_best_attempt_and_exits_4(tmp_path, monke
     assert res.exit_code == 4, res.output
     assert "round failed: the round's worker pool failed" in res.output
     assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
+
+
+def test_with_a_minimum_initial_step_c2_splits_and_the_export_carries_it(tmp_path):
+    """Pair A with min_initial_step 0.05 / 8: the in-process C2 splits the initial cells that fail for
+    their width (instead of the trainer halving the initial step), the export writes the minimum, and
+    nsr-certify's C2 built from the files has the same counts."""
+    from certifier.checks import check_c2
+    from certifier.problem import build_problem
+
+    tr = _trainer(PAIR_A, {"min_initial_step": 0.05 / 8})
+    p, weights = tr.round_problem()
+    assert p.c2_levels == 3
+    c2 = check_c2(p, tr.cfg.chunk_size)
+    assert c2.passed and c2.counts["split"] == 100 and c2.counts["leaves"] == 400
+    tr.round_blocks = []
+    rr = tr.certify_round()
+    assert rr.c2_failed == 0 and tr.cfg.initial_step == 0.05  # nothing for the trainer to refine
+    model, manifest = export(tr, tr.pair, tmp_path, 0.0, weights=weights)
+    assert json.loads(manifest.read_text())["grid"]["min_initial_step"] == 0.05 / 8
+    loaded = load(model, manifest)
+    lp = build_problem(loaded.manifest, loaded.pair, loaded.z, loaded.k, p.Lz, p.LK, refine=True)
+    again = check_c2(lp, tr.cfg.chunk_size)
+    assert again.passed and again.counts == c2.counts

@@ -213,9 +213,7 @@ class TForm:
 
     def dot(self, lam: torch.Tensor) -> TForm:
         """sum_j lam[:, j] * self[:, j] (rows of coefficients (N, D))."""
-        return TForm(
-            (lam * self.c).sum(1), torch.einsum("nd,ndk->nk", lam, self.g), (lam.abs() * self.e).sum(1)
-        )
+        return TForm((lam * self.c).sum(1), torch.einsum("nd,ndk->nk", lam, self.g), (lam.abs() * self.e).sum(1))
 
 
 def _where(mask: torch.Tensor, a: TForm, b: TForm) -> TForm:

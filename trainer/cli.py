@@ -81,7 +81,9 @@ def _default(key: str, text: str) -> str:
     "--min-initial-step",
     type=float,
     default=None,
-    help=_default("min_initial_step", "Adaptive initial cells: C2 splits initial cells down to this (none: no splitting)."),
+    help=_default(
+        "min_initial_step", "Adaptive initial cells: C2 splits initial cells down to this (none: no splitting)."
+    ),
 )
 @click.option(
     "--source-box",

@@ -221,7 +221,8 @@ class Trainer:
         for _ in range(INITIAL_HALVINGS):
             step /= 2
             grid = AxisGrid.over(self.s.initial, step)
-            levels = initial_levels(grid, cfg.min_initial_step) if p.refine is not None else 0
+            min_step = None if cfg.min_initial_step is None else min(cfg.min_initial_step, step)
+            levels = initial_levels(grid, min_step) if p.refine is not None else 0
             for ws in dict.fromkeys((wstep, step)):  # the witnesses as they are, then as fine as the cells
                 W = AxisGrid.over(self.t.initial, ws).all_centres()
                 if grid.size * len(W) > MAX_INITIAL_PAIRS:
@@ -237,6 +238,9 @@ class Trainer:
                     f"{said}): using it"
                 )
                 cfg.initial_step, cfg.witness_step = step, ws
+                if min_step != cfg.min_initial_step:  # a manifest's minimum is at most its step
+                    cfg.min_initial_step = min_step
+                    cfg.sources["min_initial_step"] = "trainer"
                 cfg.sources["initial_step"] = "trainer"
                 cfg.sources["witness_step"] = "trainer" if ws != wstep else cfg.sources.get("witness_step", "built-in")
                 self.problem = dataclasses.replace(
@@ -349,7 +353,7 @@ class Trainer:
         return dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
 
     def _box_bound(self) -> str:
-        """"bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
+        """ "bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
         else "estimate"."""
         n, nh, m = self.t.n, self.s.n, self.s.m
         c = np.r_[(self.t.states.low + self.t.states.high) / 2, (self.s.states.low + self.s.states.high) / 2]
