@@ -58,6 +58,8 @@ class Grid:
     min_state_step: float | None = None
     min_input_step: float | None = None
     split_weights: tuple[float, ...] | None = None
+    # Adaptive initial cells (format 1.3): the narrowest C2 may split an initial cell into. None: no split.
+    min_initial_step: float | None = None
 
     @property
     def finest_state_step(self) -> float:
@@ -79,7 +81,7 @@ class Grid:
             "initial_step": self.initial_step,
             "witnesses": w,
         }
-        for key in ("min_state_step", "min_input_step"):
+        for key in ("min_state_step", "min_input_step", "min_initial_step"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         if self.split_weights is not None:
@@ -230,6 +232,10 @@ def _weights(grid: _Fields) -> tuple[float, ...] | None:
 
 
 MAX_LEVELS = 30  # halvings of a root cell along one dimension, at most
+# The narrowest step or box width nsr grids: every cell width derived from it (a box width over a cell
+# count, halved up to MAX_LEVELS times) stays a normal float64 with 2^53 to spare, so halving is exact
+# and a centre's rounding is relative (subnormal widths broke the tiling of adaptive initial cells).
+MIN_STEP = 2.0**-900
 
 
 def _check_steps(file: str, m: Manifest) -> None:
@@ -238,6 +244,7 @@ def _check_steps(file: str, m: Manifest) -> None:
     for key, fine, coarse in (
         ("grid.min_state_step", g.min_state_step, g.state_step),
         ("grid.min_input_step", g.min_input_step, g.input_step),
+        ("grid.min_initial_step", g.min_initial_step, g.initial_step),
     ):
         if fine is None:
             continue
@@ -255,6 +262,7 @@ def _check_steps(file: str, m: Manifest) -> None:
     steps = [
         ("grid.min_state_step", g.min_state_step, [("systems.target.states", m.target.states)]),
         ("grid.min_input_step", g.min_input_step, [("systems.source.inputs", m.source.inputs)]),
+        ("grid.min_initial_step", g.min_initial_step, [("systems.source.initial", m.source.initial)]),
         (
             "grid.state_step",
             g.state_step,
@@ -267,8 +275,14 @@ def _check_steps(file: str, m: Manifest) -> None:
     for field_, step, boxes in steps:
         if step is None:
             continue
+        if step < MIN_STEP:
+            raise FormatError(file, field_, f"= {step!r} is below 2**-900 (cells that narrow are not gridded exactly)")
         for name, box in boxes:
             for i, width in enumerate((box.high - box.low).tolist()):
+                if 0 < width < MIN_STEP:
+                    raise FormatError(
+                        file, f"{name}", f"coordinate {i} has width {width!r}, positive and below 2**-900"
+                    )
                 cells = math.ceil(width / step) if width / step < float(MAX_CELLS_PER_DIMENSION) else None
                 if cells is None:
                     raise FormatError(
@@ -362,6 +376,7 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
             min_state_step=grid.number("min_state_step", positive=True, optional=True),
             min_input_step=grid.number("min_input_step", positive=True, optional=True),
             split_weights=_weights(grid),
+            min_initial_step=grid.number("min_initial_step", positive=True, optional=True),
         ),
         model_sha256=_hex(model, "sha256"),
         model_file=model.string("file", optional=True) or "model.onnx",

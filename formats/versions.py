@@ -11,11 +11,11 @@ import warnings
 
 from formats.errors import FormatError
 
-SPEC_VERSION = "1.4"  # docs/certificate-spec.md: the certificate nsr-certify checks
+SPEC_VERSION = "1.5"  # docs/certificate-spec.md: the certificate nsr-certify checks
 MANIFEST_FORMAT = "nsr-manifest"
-MANIFEST_VERSION = "1.2"
+MANIFEST_VERSION = "1.3"
 REPORT_FORMAT = "nsr-report"
-REPORT_VERSION = "1.4"
+REPORT_VERSION = "1.5"
 MODEL_DOMAIN = "nsr"  # ONNX metadata: nsr.format / nsr.format_version
 MODEL_FORMAT = "nsr-model"
 MODEL_VERSION = "1.0"
