@@ -132,7 +132,8 @@ def _manifest_with(tmp_path, change):
 BAD = {
     "null object": (lambda o: o.__setitem__("grid", None), "grid must be an object"),
     "huge integer": (lambda o: o.__setitem__("epsilon", 10**400), "epsilon must be a finite number"),
-    "tiny step": (lambda o: o["grid"].__setitem__("state_step", 1e-308), "into more than 2**40 cells"),
+    "tiny step": (lambda o: o["grid"].__setitem__("state_step", 1e-200), "into more than 2**40 cells"),
+    "subnormal step": (lambda o: o["grid"].__setitem__("state_step", 1e-308), "is below 2**-900"),
     "huge box": (lambda o: o["systems"]["target"]["states"].__setitem__("low", [-1e308, -1.0]), "reaches beyond"),
     "text eta": (lambda o: o["training"].__setitem__("eta", "small"), "training.eta must be a finite number"),
     "null pair": (lambda o: o.__setitem__("pair", None), "pair must be an object"),
