@@ -25,11 +25,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import torch
 
-from certifier.affine import Unsupported
+from certifier.affine import Unsupported, _axis, _Namespace
 
 
 class TForm:
@@ -228,13 +227,6 @@ def _forms(items) -> list[TForm]:
     return [first._like(v) for v in items]
 
 
-def _axis(axis: int, ndim: int) -> int:
-    ax = axis if axis >= 0 else ndim + axis
-    if not 0 <= ax <= ndim:
-        raise Unsupported(f"axis {axis}")
-    return ax
-
-
 def stack(items, axis: int = 0) -> TForm:
     fs = _forms(items)
     ax = _axis(axis, fs[0].ndim + 1)
@@ -247,40 +239,25 @@ def concatenate(items, axis: int = 0) -> TForm:
     return TForm(*(torch.cat([getattr(f, a) for f in fs], dim=ax) for a in ("c", "g", "e")))
 
 
-def _fn(name: str):
-    def call(v, *args, **kwargs):
-        if not isinstance(v, TForm) or args or kwargs:
-            raise Unsupported(f"xp.{name} of a constant or with extra arguments")
-        return getattr(v, name)()
+def _method(name: str, args: int = 0):
+    """``xp.NAME(v, ...)`` as the form's own method (refused for a constant or other arguments)."""
+
+    def call(v, *rest, **kwargs):
+        if not isinstance(v, TForm) or len(rest) != args or kwargs:
+            raise Unsupported(f"xp.{name.strip('_')} of a constant or with other arguments")
+        return getattr(v, name)(*rest)
 
     return call
-
-
-def _clip(v, low, high) -> TForm:
-    if not isinstance(v, TForm):
-        raise Unsupported("xp.clip of a constant")
-    return v.clip(low, high)
-
-
-def _abs(v) -> TForm:
-    if not isinstance(v, TForm):
-        raise Unsupported("xp.abs of a constant")
-    return abs(v)
-
-
-class _Namespace(SimpleNamespace):
-    def __getattr__(self, name: str):
-        raise Unsupported(f"xp.{name} is not supported by affine arithmetic")
 
 
 txp = _Namespace(
     stack=stack,
     concatenate=concatenate,
-    sin=_fn("sin"),
-    cos=_fn("cos"),
-    sqrt=_fn("sqrt"),
-    abs=_abs,
-    clip=_clip,
+    sin=_method("sin"),
+    cos=_method("cos"),
+    sqrt=_method("sqrt"),
+    abs=_method("__abs__"),
+    clip=_method("clip", 2),
     pi=math.pi,
 )
 """The array module to pass to a case's ``step``/``output`` to evaluate it on :class:`TForm` values."""
