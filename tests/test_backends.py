@@ -63,6 +63,7 @@ def test_a_worker_with_other_code_is_refused(tmp_path, cluster):
     assert code == 4 and "run other nsr code" in out and "verdict" not in out
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_user_case_file_travels_as_bytes(tmp_path, cluster):
     """The manifest names case.py relative to itself; workers never resolve that path: they load the
     bytes the client sent (checked against the sha256), so it works from any directory or node."""

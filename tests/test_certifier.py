@@ -36,6 +36,7 @@ def test_hand_written_linear_certificate_passes(linear_cert):
     assert all(v >= 0 for v in c3.margins.values())
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_shipped_linear_example_passes():
     """The shipped certificates stay valid (they pin the case files' hashes: rebuild after edits)."""
     from pathlib import Path

@@ -220,6 +220,7 @@ def test_output_coordinates_cannot_be_declared_apart_from_the_output():
         dataclasses.replace(lin, output_fn=cases.Projection((0, 0)), output_dim=2)
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_case_file_relative_to_the_manifest_resolves_from_any_directory(tmp_path):
     model, manifest, _ = cert_for_case_file(tmp_path, LINEAR_CASE)
     assert json.loads(manifest.read_text())["pair"]["case"] == "case.py:make"

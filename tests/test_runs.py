@@ -173,6 +173,7 @@ def test_a_key_given_twice_is_refused(tmp_path):
     assert res.exit_code == 3 and "names the key 'epsilon' twice" in res.output
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_forged_checkpoint_line_is_not_believed(tmp_path):
     """A resumed PASS relies on the checkpoint's lines: one edited to clear its failures does not
     verify (HMAC under this user's key), so its block is computed again and the verdict stays FAIL.

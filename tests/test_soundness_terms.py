@@ -189,7 +189,10 @@ ADAPTIVE = {
 }
 
 
-@pytest.mark.parametrize("term", list(ADAPTIVE))
+SLOW_TERMS = {"z's float64 evaluation bound", "L_uh rho_u", "a leaf's T window L_h r_x + L_hh r_xh"}
+
+
+@pytest.mark.parametrize("term", [pytest.param(t, marks=pytest.mark.slow) if t in SLOW_TERMS else t for t in ADAPTIVE])
 def test_dropping_a_leaf_term_lets_a_planted_bug_through(tmp_path, monkeypatch, term):
     """The same, with --refine on: the per-leaf radii and the interval path."""
     fn, weak, planted = ADAPTIVE[term]
@@ -253,6 +256,7 @@ def test_true_planted_certificates_hold_on_dense_samples():
         assert np.all((y[live] >= t.states.low) & (y[live] <= t.states.high))
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_dropping_the_case_rounding_lets_huge_outputs_through(tmp_path, monkeypatch):
     """Outputs of magnitude 1e11 round in steps of 1.5e-5 in float64: with only 1.5e-3 of (c) margin
     left, the allowance for the case's own float64 rounding (64 ulps of 1e11, twice) fails it."""

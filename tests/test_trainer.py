@@ -135,6 +135,7 @@ def test_demo_trains_to_a_certificate_nsr_certify_accepts(tmp_path):
     assert "verdict: PASS" in out.output
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_adaptive_training_writes_the_minimum_steps_and_weights(tmp_path):
     """nsr-train --min-state-step/--min-input-step: the rounds use the certifier's adaptive engine, the
     manifest gets grid.min_* and measured split weights, and nsr-certify (adaptive) accepts it."""

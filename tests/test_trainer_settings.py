@@ -136,6 +136,7 @@ def _tiny(tmp_path) -> str:
     return str(f)
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
     """Pair A's adaptive round takes minutes; a 0.15-minute budget cuts it, and the run still writes the
     best attempt and a checkpoint, and exits 1 (the cut round is not a pass)."""
@@ -165,6 +166,7 @@ def test_the_budget_bounds_the_whole_run_checks_included(tmp_path):
 @pytest.mark.parametrize(
     "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")], ids=["INT", "TERM"]
 )
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_stop_signal_writes_the_best_attempt_and_a_checkpoint(tmp_path, sig, code, word):
     """Ctrl-C, or SIGTERM (a CI job's timeout): the best attempt and a checkpoint are written, and the
     exit code says which signal stopped the run."""
