@@ -257,6 +257,7 @@ def test_the_claim_states_epsilon_exactly_and_the_certified_boxes(tmp_path):
     assert "float32" in claim
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_vacuous_pass_is_said_loudly(linear_cert, tmp_path):
     """A PASS where most (cell, input) pairs are exempt, or the T-cover is empty, or every cell is out:
     the verdict stays PASS, and the summary, the JSON and JUnit say how little it says."""

@@ -86,6 +86,7 @@ def test_an_interrupted_run_resumes_to_the_same_report(tmp_path):
     assert without_meta(report) == without_meta(whole)
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_a_checkpoint_of_another_run_is_refused(tmp_path):
     model, manifest = build_linear(tmp_path)
     ckpt = tmp_path / "run.ckpt"

@@ -108,6 +108,7 @@ def test_in_and_out_hinges_follow_the_one_step_error():
     assert L["in"] > 1.0 and L["out"] == 0.0
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_resume_continues_where_it_stopped(tmp_path):
     cfg = load_config("linear", None, "default", {"max_rounds": 1, "round_every": 20})
     pair = cases.load("linear")

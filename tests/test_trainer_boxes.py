@@ -84,7 +84,7 @@ def test_a_box_outside_the_output_margin_has_a_loss_that_reaches_the_networks(tr
     assert grads and any(float(g.abs().sum()) > 0 for g in grads)
 
 
-@pytest.mark.parametrize("adaptive", [False, True], ids=["uniform", "adaptive"])
+@pytest.mark.parametrize("adaptive", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["uniform", "adaptive"])
 def test_counterexamples_are_boxes_with_their_sizes(adaptive):
     """The failing cells a round collects carry their half-widths: the grid's on the uniform grid, the
     leaf's own with adaptive cells (at most the root cell's, widened by a few ulps, at least the finest leaf's), and

@@ -100,6 +100,7 @@ def test_source_box_parsing_and_bounds():
         narrowed(src, [[-0.6, 0.6], [-0.1, 0.1]])
 
 
+@pytest.mark.slow  # default tier under 5 minutes on a slow day; CI runs the slow tier too
 def test_the_manifest_names_the_smaller_source_box_and_records_how_to_reproduce(tmp_path):
     res = _cli(["linear", "--out", str(tmp_path), "--source-box", "0.5", "--max-rounds", "1", "-q"])
     assert res.exit_code in (0, 1), res.output
