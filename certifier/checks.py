@@ -316,9 +316,14 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     counts = {"failed": 0, "violated": 0, "nonfinite": 0, "split": 0, "leaves": 0, "evaluated": 0}
     lowest = np.inf
     worst: dict[str, list] = {}
-    nh = len(grid.counts)
-    offsets = np.stack(np.unravel_index(np.arange(2**nh), (2,) * nh), axis=-1)  # a cell's children
     levels = int(p.c2_levels)
+    if levels:  # a cell's children: 2 i + j along the dimensions of positive width (AxisGrid.finer), i elsewhere
+        along = grid.split_dims()
+        mult = np.where(along, 2, 1)
+        k = int(along.sum())
+        offsets = np.zeros((2**k, len(grid.counts)), dtype=np.int64)
+        offsets[:, along] = np.stack(np.unravel_index(np.arange(2**k), (2,) * k), axis=-1)
+        parents = max(1, cper // 2**k)  # children of this many parents at a time: memory ~ cper rows per level
 
     def visit(level: int, idx: np.ndarray) -> None:
         """Check the cells ``idx`` (multi-indices on the grid of ``level`` halvings); split or count them."""
@@ -335,8 +340,10 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
             split = failed & ~viol & (level < levels)
             if split.any():
                 counts["split"] += int(split.sum())
-                kids = (2 * sub[split][:, None, :] + offsets[None]).reshape(-1, nh)
-                visit(level + 1, kids)
+                todo = sub[split]
+                for a in range(0, len(todo), parents):
+                    kids = (mult * todo[a : a + parents][:, None, :] + offsets[None]).reshape(-1, len(mult))
+                    visit(level + 1, kids)
             final = ~split
             counts["leaves"] += int(final.sum())
             counts["nonfinite"] += nf
@@ -401,7 +408,7 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
         res.passed = False
         cells = (
             f"{n_cells} source initial cells"
-            if not levels
+            if not counts["split"]
             else f"{counts['leaves']} source initial cells (after splitting)"
         )
         res.reasons.append(

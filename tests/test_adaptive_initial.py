@@ -226,3 +226,17 @@ def test_a_zero_width_dimension_is_not_split():
     f = g.finer(3)
     assert np.array_equal(f.counts, [32, 1]) and np.array_equal(f.steps, [0.1 / 8, 0.0])
     assert initial_levels(g, 0.1 / 8) == 3
+
+
+def test_a_zero_width_dimension_gives_two_children_not_four():
+    """X_hat0 = [-0.2, 0.2] x {0} in the pendulum's 2-D source: a split cell has 2 children (the width-0
+    dimension stays one cell), so every split adds one leaf; the counts agree for any chunk."""
+    from cases.system import Box
+
+    q = _pendulum_problem(_bump_z(2, 2, (0.0, 0.0), dip=False), 0.1, 0.1 / 8)
+    g = AxisGrid.over(Box([-0.2, 0.0], [0.2, 0.0]), 0.1)
+    q = dataclasses.replace(q, s0grid=g, r0=g.radius, c2_levels=initial_levels(g, 0.1 / 8))
+    rs = [C.check_c2(q, chunk) for chunk in (len(q.witnesses), 1 << 16)]
+    r = rs[0]
+    assert r.counts["split"] > 0 and r.counts["leaves"] == g.size + r.counts["split"]
+    assert rs[1].counts == r.counts and rs[1].worst == r.worst
