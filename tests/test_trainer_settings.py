@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -200,12 +201,17 @@ def test_a_stop_signal_writes_the_best_attempt_and_a_checkpoint(tmp_path, sig, c
         if line.startswith("round 1:"):
             proc.send_signal(sig)
             break
+    # The rest through the same file object (communicate() reads the pipe itself and would drop what the
+    # loop above had already buffered: the lines right after round 1's, when they came in the same read).
+    watchdog = threading.Timer(60, proc.kill)
+    watchdog.start()
     try:
-        rest, _ = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired as exc:
-        proc.kill()
-        more = exc.output.decode(errors="replace") if isinstance(exc.output, bytes) else exc.output or ""
-        raise AssertionError(f"nsr-train went on after {sig!r}:\n" + "".join(lines) + more) from None
+        rest = proc.stdout.read()
+        proc.wait()
+    finally:
+        watchdog.cancel()
+    if proc.returncode == -signal.SIGKILL:
+        raise AssertionError(f"nsr-train went on after {sig!r}:\n" + "".join(lines) + rest)
     out = "".join(lines) + rest
     assert proc.returncode == code, out
     assert f"{word}: writing the best attempt" in out
