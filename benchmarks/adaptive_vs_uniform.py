@@ -12,12 +12,16 @@ closed-loop run with its own), and four runs are timed on all cores:
 
 The pendulum (examples/pendulum, built by examples/build_pendulum.py) runs only the default: its
 uniform grid at the finest step is far beyond any budget (the cover's bound is printed), and the
-interval and linear levels split its leaves down to the minimum size without certifying it.
+interval and linear levels split its leaves down to the minimum size without certifying it. Its rows
+add a fifth run, the same relation and interface with cells in the relation's coordinates (spec v1.6,
+``build_pendulum.py --coordinates``), on examples/pendulum's X_hat = [-0.25, 0.25]^2 and on the case's
+own [-0.5, 0.5]^2; there the run in (x, x_hat) takes about half an hour on 2 cores and runs only with
+``--slow`` (docs/reproduction.md section 7 records it).
 
 It prints one row per configuration (pairs or evaluations, wall seconds, verdict) and, last,
 ``demo: uniform N pairs, adaptive M evaluations, ratio R`` for the shipped demo at its epsilon.
 
-    python benchmarks/adaptive_vs_uniform.py [--uniform-max 500000000] [--quick]
+    python benchmarks/adaptive_vs_uniform.py [--uniform-max 500000000] [--quick] [--slow]
 """
 
 from __future__ import annotations
@@ -39,14 +43,25 @@ from certifier.problem import write_split_weights  # noqa: E402
 from formats.files import write_json_atomic  # noqa: E402
 from formats.versions import MANIFEST_VERSION  # noqa: E402
 
-# (label, example folder, epsilon, root step, minimum step, closed loop only)
+# (label, example folder, epsilon, root step, minimum step, closed loop only, pendulum half box: the
+# coordinates run, and for a folder of None the certificate in (x, x_hat) built at it)
 CONFIGS = [
-    ("linear", "linear", None, 0.06, 0.02, False),
-    ("demo", "demo", None, 0.04, 0.01, False),
-    ("demo eps=0.03", "demo", 0.03, 0.02, 0.005, False),
-    ("demo eps=0.02", "demo", 0.02, 0.02, 0.0025, False),
-    ("pendulum", "pendulum", None, None, None, True),
+    ("linear", "linear", None, 0.06, 0.02, False, None),
+    ("demo", "demo", None, 0.04, 0.01, False, None),
+    ("demo eps=0.03", "demo", 0.03, 0.02, 0.005, False, None),
+    ("demo eps=0.02", "demo", 0.02, 0.02, 0.0025, False, None),
+    ("pendulum", "pendulum", None, None, None, True, 0.25),
+    ("pendulum X_hat = [-0.5, 0.5]^2", None, None, None, None, True, 0.5),
 ]
+
+
+def pendulum(out: Path, half_box: float, coordinates: bool) -> Path:
+    """A pendulum certificate built by examples/build_pendulum.py (its folder)."""
+    sys.path.insert(0, str(ROOT / "examples"))
+    from build_pendulum import build
+
+    build(out, half_box=half_box, coordinates=coordinates)
+    return out
 
 
 def manifest_for(
@@ -93,18 +108,25 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--uniform-max", type=int, default=500_000_000, help="run uniform only up to this many pairs")
     ap.add_argument("--quick", action="store_true", help="only the shipped demo (the last line)")
+    ap.add_argument("--slow", action="store_true", help="also the 30-minute run in (x, x_hat) of the large pendulum")
     args = ap.parse_args()
     configs = [c for c in CONFIGS if c[0] == "demo"] if args.quick else CONFIGS
     tmp = Path(tempfile.mkdtemp(prefix="nsr-bench-"))
     print(f"cores: {os.cpu_count()}; uniform runs up to {args.uniform_max:,} pairs")
     print(
         "| case | finest step | uniform pairs | s | verdict | adaptive, interval: evaluations | s | verdict "
-        "| adaptive, + linear: evaluations | s | verdict | adaptive, + closed loop: evaluations | s | verdict | ratio |"
+        "| adaptive, + linear: evaluations | s | verdict | adaptive, + closed loop: evaluations | s | verdict "
+        "| relation coordinates: evaluations | s | verdict | ratio |"
     )
-    print("| --- " * 15 + "|")
+    print("| --- " * 18 + "|")
     last = None
-    for label, name, eps, step, fine, only in configs:
-        folder = ROOT / "examples" / name
+    for label, name, eps, step, fine, only, half_box in configs:
+        folder = ROOT / "examples" / name if name else pendulum(tmp / label / "xy", half_box, False)
+        coords = None
+        if half_box is not None:  # the same relation and interface, cells in the relation's coordinates
+            cf = pendulum(tmp / label / "xi", half_box, True)
+            counts, wall, verdict = timed(cf / "model.onnx", cf / "manifest.json")
+            coords = f"{counts['evaluations']:,} | {wall:.1f} | {verdict}"
         model = folder / "model.onnx"
         uni = manifest_for(folder, tmp / label / "uniform.json", eps, fine, None, True)
         ada = manifest_for(folder, tmp / label / "adaptive.json", eps, step, fine, False)
@@ -122,14 +144,16 @@ def main() -> None:
             n_u, wall_u, verdict_u = None, None, "not run"
             uni_cells = f"<= {bound:,}"
         cells = []
+        best = None
         for bounds in ("interval", "linear", "closed-loop"):
-            if only and bounds != "closed-loop":
+            if (only and bounds != "closed-loop") or (name is None and not args.slow):
                 cells.append("not run | - | -")
                 continue
             counts, wall, verdict = timed(model, ada if bounds == "closed-loop" else ada_lin, bounds=bounds)
             cells.append(f"{counts['evaluations']:,} | {wall:.1f} | {verdict}")
-        best = counts["evaluations"]
-        ratio = f"{n_u / best:.1f}" if n_u else "-"
+            best = counts["evaluations"]
+        cells.append(coords or "- | - | -")
+        ratio = f"{n_u / best:.1f}" if n_u and best else "-"
         wu = "-" if wall_u is None else f"{wall_u:.1f}"
         print(
             f"| {label} | {fine} (roots {step}) | {uni_cells} | {wu} | {verdict_u} | {' | '.join(cells)} | {ratio} |",

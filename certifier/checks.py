@@ -17,6 +17,7 @@ from cases.audit import audit_system
 from cases.system import System, closed_loop_step
 from certifier import margins as M
 from certifier.bounds import Bounds, lipschitz_bounds
+from certifier.cover import t_cover
 from certifier.load import Loaded, with_spec
 from certifier.problem import Problem
 from certifier.refine import Refinement, refine_block
@@ -70,7 +71,13 @@ def check_c0(loaded: Loaded, refine: bool = False) -> tuple[CheckResult, Bounds,
     rx = rxh = r
     if refine:
         n, nh = m.target.states.dim, m.source.states.dim
-        rx, rxh, rho = finest_radii(Refinement.of(loaded.grids.state, loaded.grids.inputs, n, nh, m.grid), n, nh)
+        state, frame = loaded.grids.state, None
+        if m.grid.coordinates is not None:  # the finest leaves' bounding boxes in (x, x_hat)
+            cover = t_cover(
+                with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source), m.grid, m.epsilon
+            )
+            state, frame = cover.grid, cover.frame
+        rx, rxh, rho = finest_radii(Refinement.of(state, loaded.grids.inputs, n, nh, m.grid, frame=frame), n, nh)
         r = max(rx, rxh)
     slack_used = M.output_slack(m.target.lipschitz, m.source.lipschitz, rx, rho, rxh)
     res = CheckResult("C0", "static: network bounds and output slack", True)

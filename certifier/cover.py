@@ -173,6 +173,61 @@ class TCover:
         }
 
 
+class CoordinateCover:
+    """The root cells in relation coordinates (spec v1.6): the grid over Xi (``certifier.coordinates``),
+    keeping every cell whose parallelepiped's bounding box meets X x X_hat (a cell that misses it holds
+    no point of R); whether a cell may meet T is decided per cell by C3 (``certifier.refine``), on its
+    bounding box and on its form. ``cells`` gives (multi-indices, target and source centres of the
+    clipped bounding boxes), the interface of :class:`TCover`."""
+
+    mode = "coordinates"
+
+    def __init__(self, frame, state_step: float) -> None:
+        self.frame = frame
+        self.grid = AxisGrid.over(frame.root, state_step)
+        self.n, self.nh = frame.n, frame.nh
+        hw = np.full(self.grid.steps.size, self.grid.radius)
+        self.r = float(np.max(frame.half_widths(hw)))  # any leaf's bounding box is at most this wide
+
+    @property
+    def candidates(self) -> int:
+        return self.grid.size
+
+    def blocks(self, chunk: int) -> list[tuple[int, int]]:
+        if self.grid.size >= 2**62:
+            raise OverflowError(f"the cover has {self.candidates:.3g} candidate cells: too many to enumerate")
+        return [(s, min(s + chunk, self.grid.size)) for s in range(0, self.grid.size, max(1, chunk))]
+
+    def cells(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        idx = np.stack(np.unravel_index(np.arange(start, stop, dtype=np.int64), tuple(self.grid.counts)), axis=-1)
+        hw = np.full((len(idx), self.grid.steps.size), self.grid.radius)
+        c, _, empty = self.frame.clipped(*self.frame.boxes(self.grid.centres(idx), hw))
+        keep = ~empty
+        return idx[keep], c[keep, : self.n], c[keep, self.n :]
+
+    def to_json(self) -> dict:
+        return {
+            "mode": self.mode,
+            "grid": self.grid.to_json(),
+            "half_width": self.r,
+            "candidates": self.candidates,
+            "coordinates": self.frame.to_json(),
+        }
+
+
+def t_cover(target: System, source: System, grid, epsilon: float, refine: bool = True):
+    """The cover C3 runs on: in relation coordinates when the manifest's ``grid`` names them and cells are
+    adaptive (``--refine off`` checks the uniform grid over X x X_hat of spec v1.1, which does not use
+    them), else the T-cover over X x X_hat."""
+    if refine and getattr(grid, "coordinates", None) is not None:
+        from certifier.coordinates import Frame
+
+        return CoordinateCover(
+            Frame.of(grid.coordinates, target.states, source.states, grid.state_step), grid.state_step
+        )
+    return TCover(target, source, grid.state_step, epsilon)
+
+
 @dataclass(frozen=True)
 class Grids:
     """The discretisation as grids, nothing enumerated: built once, right after loading, and used by C0,

@@ -24,7 +24,7 @@ from certifier.backends import Payload, cluster_info, connect, map_blocks, own_f
 from certifier.bounds import Bounds
 from certifier.checkpoint import Checkpoint
 from certifier.checks import CheckResult, c3_block, c3_result, check_c0, check_c1, check_c2
-from certifier.cover import TCover
+from certifier.cover import t_cover
 from certifier.crosscheck import crosscheck
 from certifier.load import Loaded, with_spec
 from certifier.problem import Problem, block_cells, plan
@@ -88,11 +88,11 @@ class Outcome:
         return self
 
 
-def cost_of(loaded: Loaded) -> dict:
+def cost_of(loaded: Loaded, refine: bool = True) -> dict:
     """Cover sizes from the grids alone (nothing is enumerated), in Python ints."""
     m, g = loaded.manifest, loaded.grids
-    tcover = TCover(
-        with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source), m.grid.state_step, m.epsilon
+    tcover = t_cover(
+        with_spec(loaded.pair.target, m.target), with_spec(loaded.pair.source, m.source), m.grid, m.epsilon, refine
     )
     return {
         "t_cover_candidates": tcover.candidates,
@@ -297,7 +297,7 @@ def run(
     if not c1.passed:  # nothing below is meaningful with wrong inputs
         return out.stopped(t0)
 
-    cost = cost_of(loaded)
+    cost = cost_of(loaded, opts.refine)
     say(
         f"cost: {cost['t_cover_candidates']:,} candidate cells x {cost['input_cells']:,} input cells = "
         f"at most {cost['pairs_upper_bound']:,} (cell, input) pairs; {cost['initial_cells']:,} initial cells x "

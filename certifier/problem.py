@@ -15,7 +15,7 @@ import numpy as np
 
 from cases.system import System
 from certifier.bounds import Bounds
-from certifier.cover import AxisGrid, Grids, TCover
+from certifier.cover import AxisGrid, CoordinateCover, Grids, TCover, t_cover
 from certifier.load import Loaded, with_spec
 from certifier.refine import Refinement, split_weights
 from certifier.rounding import Rounding, network_rounding
@@ -35,7 +35,7 @@ class Problem:
     LK: float
     eps: float
     delta: float
-    tcover: TCover
+    tcover: TCover | CoordinateCover
     ugrid: AxisGrid
     ucentres: np.ndarray
     rho: float
@@ -109,10 +109,14 @@ class Problem:
     ) -> Problem:
         """The problem on grids already built (``Grids``): the T-cover, the centres, the rounding bounds.
         With ``refine_grid`` (a manifest ``Grid``), C3 refines the root cells adaptively."""
-        tcover = TCover(target, source, state_step, eps)
+        if refine_grid is not None:
+            tcover = t_cover(target, source, refine_grid, eps)
+        else:
+            tcover = TCover(target, source, state_step, eps)
         refine = None
         if refine_grid is not None:
-            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, bounds)
+            frame = getattr(tcover, "frame", None)
+            refine = Refinement.of(tcover.grid, grids.inputs, target.n, source.n, refine_grid, bounds, frame)
         p = Problem(
             target=target,
             source=source,

@@ -28,7 +28,8 @@ import numpy as np
 from cases.system import closed_loop_step
 from certifier import margins as M
 from certifier import successors
-from certifier.relaxation import interval_bounds, linear_lower, linear_range, supports
+from certifier.coordinates import Frame
+from certifier.relaxation import interval_bounds, linear_lower, linear_lower_form, linear_range, supports
 from certifier.results import WORST, StepResult, TreeStats
 from certifier.rows import row_max, row_max_abs, row_min
 from formats.network import widen
@@ -51,10 +52,12 @@ class Refinement:
     nh: int
     bounds: str = "closed-loop"  # "interval", "linear" (then the relaxation) or "closed-loop" (then affine successors)
     closed_loop_note: str | None = None  # why the closed loop cannot be bounded for this problem (None: it can)
+    frame: Frame | None = None  # relation coordinates: leaves are boxes in xi (then u_hat), not in (x, x_hat)
 
     @staticmethod
-    def of(state_grid, input_grid, n: int, nh: int, grid, bounds: str = "closed-loop") -> Refinement:
-        """From the root grids (``AxisGrid`` over X x Xh and over Uh) and the manifest's ``Grid``."""
+    def of(state_grid, input_grid, n: int, nh: int, grid, bounds: str = "closed-loop", frame=None) -> Refinement:
+        """From the root grids (``AxisGrid`` over X x Xh, or over Xi with a ``frame``, and over Uh) and the
+        manifest's ``Grid``."""
         low = np.r_[state_grid.low, input_grid.low].astype(np.float64)
         steps = np.r_[state_grid.steps, input_grid.steps].astype(np.float64)
         high = low + steps * np.r_[state_grid.counts, input_grid.counts]
@@ -69,7 +72,9 @@ class Refinement:
         weights = np.ones(steps.size) if grid.split_weights is None else np.asarray(grid.split_weights, np.float64)
         if bounds not in BOUND_LEVELS:
             raise ValueError(f"bounds must be one of {BOUND_LEVELS}, got {bounds!r}")
-        return Refinement(low, steps, np.maximum(np.abs(low), np.abs(high)), levels, weights, n, nh, bounds)
+        return Refinement(
+            low, steps, np.maximum(np.abs(low), np.abs(high)), levels, weights, n, nh, bounds, None, frame
+        )
 
     @property
     def linear(self) -> bool:
@@ -97,7 +102,22 @@ class Refinement:
         return int(self.max_level.sum())
 
     def finest_half_widths(self) -> np.ndarray:
-        return self.half_widths(self.max_level[None, :])[0]
+        """The finest leaf's half-widths in (x, x_hat, u_hat) (with a frame: of its bounding box in v)."""
+        hw = self.half_widths(self.max_level[None, :])[0]
+        if self.frame is None:
+            return hw
+        ns = self.n + self.nh
+        return np.r_[self.frame.half_widths(hw[:ns]), hw[ns:]]
+
+    def boxes(self, c: np.ndarray, hw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(centres, half-widths, empty) in (x, x_hat, u_hat) of leaves with centres ``c`` and half-widths
+        ``hw`` in the leaves' own coordinates: the leaves themselves without a frame; with one, each
+        parallelepiped's bounding box intersected with X x X_hat (``empty``: it misses X x X_hat)."""
+        if self.frame is None:
+            return c, hw, np.zeros(len(c), bool)
+        ns = self.n + self.nh
+        cb, hb, empty = self.frame.clipped(*self.frame.boxes(c[:, :ns], hw[:, :ns]))
+        return np.concatenate([cb, c[:, ns:]], axis=1), np.concatenate([hb, hw[:, ns:]], axis=1), empty
 
     def widths(self, lvl: np.ndarray) -> np.ndarray:
         return self.steps * np.ldexp(1.0, -lvl)
@@ -115,6 +135,8 @@ class Refinement:
         """The dimensions of x, of x_hat and of u_hat: each system's constants see only the largest
         half-width among its own coordinates."""
         n, ns = self.n, self.n + self.nh
+        if self.frame is not None:  # xi's coordinates mix the systems' own: each is its own group
+            return [np.array([d]) for d in range(ns)] + [np.arange(ns, self.dims)]
         return [np.arange(0, n), np.arange(n, ns), np.arange(ns, self.dims)]
 
     def choose(self, lvl: np.ndarray, room: np.ndarray) -> np.ndarray:
@@ -193,6 +215,69 @@ def out_test(p, lo: np.ndarray, hi: np.ndarray, zc: np.ndarray, rx: np.ndarray, 
     return out
 
 
+def form_drop(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray) -> np.ndarray:
+    """Rows (leaves in relation coordinates, state part: xi centres ``cx``, half-widths ``hx``) whose
+    parallelepiped misses T: some coordinate of h(x) - h_hat(x_hat), bounded on the leaf's form, lies
+    beyond eps by more than rounding on the whole leaf. Only for outputs that are projections (a type:
+    their forms are exact selections of the state's, no case code runs); otherwise none."""
+    ct, cs = p.target.output_coords, p.source.output_coords
+    if ct is None or cs is None or not len(cx):
+        return np.zeros(len(cx), bool)
+    F = ref.frame.form(cx, hx)
+    diff = F[:, list(ct)] - F[:, [ref.n + j for j in cs]]
+    with np.errstate(invalid="ignore"):
+        gap = np.maximum(diff.lower() - p.eps, -p.eps - diff.upper())
+        beyond = row_max(gap - M.arithmetic(gap, p.eps))
+    return beyond > 0
+
+
+def form_out(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray, stats: TreeStats) -> np.ndarray:
+    """Rows (as in :func:`form_drop`) whose parallelepiped holds no point with z >= 0: z's linear
+    relaxation maximised over the leaf's form (its first layer's pre-activations from the form itself),
+    below -delta. Tried only where z at the form's centre is below -delta (elsewhere no upper bound can
+    be); counted as the closed-loop level of the out test (it bounds z on the leaf's form)."""
+    out = np.zeros(len(cx), bool)
+    if not len(cx) or not (ref.linear and supports(p.z)):
+        return out
+    dl = M.delta(p)
+    F = ref.frame.form(cx, hx)
+    n = ref.n
+    zc = p.zval(F.c[:, :n], F.c[:, n:])
+    hope = np.nonzero(np.isfinite(zc) & (zc + M.z_rounding(p) + M.arithmetic(zc, dl) < -dl))[0]
+    if len(hope):
+        ub = -linear_lower_form(p.z, F[hope], -1.0)
+        ok = ub + M.arithmetic(ub, dl) < -dl
+        stats.wins.out.closed_loop += int(ok.sum())
+        out[hope[ok]] = True
+    return out
+
+
+def _state_tests(p, ref: Refinement, cx, hx, c, hw, zc, cerr, tree: TreeStats) -> tuple[np.ndarray, np.ndarray]:
+    """(dropped, out) of leaves' state parts (own coordinates ``cx``, ``hx``; boxes in (x, x_hat) ``c``,
+    ``hw``, with z and the output error at the box centres): the keep test of T and the out test on the
+    boxes, and with relation coordinates the same two on the leaves' forms."""
+    n, ns = ref.n, ref.n + ref.nh
+    x, xh = c[:, :n], c[:, n:ns]
+    rx, rxh = hw[:, :n].max(axis=1), hw[:, n:ns].max(axis=1)
+    hx_, hxh = p.target.output(x, np), p.source.output(xh, np)
+    window = M.leaf_keep_window(p, rx, rxh)
+    allow = M.case_rounding(hx_, x) + M.case_rounding(hxh, xh)
+    allow = allow + M.arithmetic(cerr, window, row_max_abs(hx_), row_max_abs(hxh))
+    dropped = np.isfinite(cerr) & (cerr > window + allow)
+    if ref.frame is not None:
+        rest = np.nonzero(~dropped)[0]
+        dropped[rest[form_drop(p, ref, cx[rest, :ns], hx[rest, :ns])]] = True
+    out = np.zeros(len(c), bool)
+    rest = np.nonzero(~dropped)[0]
+    if ref.frame is not None and len(rest):
+        out[rest[form_out(p, ref, cx[rest, :ns], hx[rest, :ns], tree)]] = True
+        rest = rest[~out[rest]]
+    if len(rest):
+        slo, shi = widen(c[rest, :ns], hw[rest, :ns])
+        out[rest] = out_test(p, slo, shi, zc[rest], rx[rest], rxh[rest], tree)
+    return dropped, out
+
+
 def refine_block(p, start: int, stop: int, chunk: int, collect: int = 0) -> StepResult:
     """C3 on the root cells of base indices [start, stop) of the T-cover, refined (see the module doc)."""
     ref: Refinement = p.refine
@@ -203,15 +288,32 @@ def refine_block(p, start: int, stop: int, chunk: int, collect: int = 0) -> Step
     n, nh = ref.n, ref.nh
     ns = n + nh
     hw = ref.half_widths(np.zeros((1, ref.dims), dtype=np.int64))[0]
-    rx, rxh = np.full(len(X), hw[:n].max()), np.full(len(X), hw[n:ns].max())
-    zc = p.zval(X, XH)
-    cerr = row_max_abs(p.target.output(X, np) - p.source.output(XH, np))
-    st.nonfinite += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
-    lo, hi = widen(np.concatenate([X, XH], axis=1), hw[:ns])
-    out = out_test(p, lo, hi, zc, rx, rxh, st.tree)
+    if ref.frame is None:  # the T-cover kept these cells by the same keep test: only the out test
+        zc = p.zval(X, XH)
+        cerr = row_max_abs(p.target.output(X, np) - p.source.output(XH, np))
+        rx, rxh = np.full(len(X), hw[:n].max()), np.full(len(X), hw[n:ns].max())
+        st.nonfinite += int((~np.isfinite(zc) | ~np.isfinite(cerr)).sum())
+        lo, hi = widen(np.concatenate([X, XH], axis=1), hw[:ns])
+        out = out_test(p, lo, hi, zc, rx, rxh, st.tree)
+    else:  # cells of Xi whose (wider) bounding box meets X x X_hat: tested here, as whole cells
+        lvl0 = np.zeros((len(X), ref.dims), dtype=np.int64)
+        cx = ref.centres(lvl0, np.concatenate([idx, lvl0[:, ns:]], axis=1))
+        hx = np.broadcast_to(hw, cx.shape)
+        c, hb, empty = ref.boxes(cx, hx)
+        zc = p.zval(c[:, :n], c[:, n:ns])
+        cerr = row_max_abs(p.target.output(c[:, :n], np) - p.source.output(c[:, n:ns], np))
+        dropped, out = empty.copy(), np.zeros(len(X), bool)
+        rest = np.nonzero(~empty)[0]
+        dropped[rest], out[rest] = _state_tests(
+            p, ref, cx[rest], hx[rest], c[rest], hb[rest], zc[rest], cerr[rest], st.tree
+        )
+        st.tree.dropped += int(dropped.sum())
+        st.cells -= int(dropped.sum())
+        st.nonfinite += int(((~np.isfinite(zc) | ~np.isfinite(cerr)) & ~dropped).sum())
+        out &= ~dropped
     st.out_cells += int(out.sum())
     st.tree.finish(np.zeros((int(out.sum()), ref.dims), dtype=np.int64))
-    act = np.nonzero(~out)[0]
+    act = np.nonzero(~out)[0] if ref.frame is None else np.nonzero(~out & ~dropped)[0]
     st.active_cells = len(act)
     J = len(p.ucentres)
     uidx = np.stack(np.unravel_index(np.arange(J), tuple(p.ugrid.counts)), axis=-1).astype(np.int64)
@@ -242,35 +344,32 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     ns = n + nh
     t, s = p.target, p.source
     dl = M.delta(p)
-    c = ref.centres(lvl, li)
-    hw = ref.half_widths(lvl)
+    # The leaves in their own coordinates (cx, hx: with relation coordinates xi, then u_hat) and as boxes
+    # of (x, x_hat, u_hat) (c, hw: the leaves, or the parallelepipeds' bounding boxes within X x X_hat,
+    # which hold every point of R in them); every box-based bound below runs on c, hw.
+    cx, hx = ref.centres(lvl, li), ref.half_widths(lvl)
+    c, hw, empty = ref.boxes(cx, hx)
     x, xh, uh = c[:, :n], c[:, n:ns], c[:, ns:]
     rx, rxh, ru = hw[:, :n].max(axis=1), hw[:, n:ns].max(axis=1), hw[:, ns:].max(axis=1)
     N = len(c)
     tree.tests += N
     depth = lvl.sum(axis=1)
-    # A leaf that cannot meet T holds no point of R (roots were kept by the T-cover's own test).
-    hx, hxh = t.output(x, np), s.output(xh, np)
-    cerr = row_max_abs(hx - hxh)
-    window = M.leaf_keep_window(p, rx, rxh)
-    allow = M.case_rounding(hx, x) + M.case_rounding(hxh, xh)
-    allow = allow + M.arithmetic(cerr, window, row_max_abs(hx), row_max_abs(hxh))
-    dropped = ~is_root & np.isfinite(cerr) & (cerr > window + allow)
+    cerr = row_max_abs(t.output(x, np) - s.output(xh, np))
+    zc = p.zval(x, xh)
+    # A leaf that cannot meet T, or whose parallelepiped misses X x X_hat, holds no point of R; a leaf
+    # with no point where z >= 0 is out. Roots were tested as whole cells (by the cover and refine_block).
+    dropped, out = empty & ~is_root, np.zeros(N, dtype=bool)
+    nr = np.nonzero(~is_root & ~empty)[0]
+    if len(nr):
+        dropped[nr], out[nr] = _state_tests(p, ref, cx[nr], hx[nr], c[nr], hw[nr], zc[nr], cerr[nr], tree)
     tree.dropped += int(dropped.sum())
     keep = np.nonzero(~dropped)[0]
     at = keep
-    c, hw, x, xh, uh = c[keep], hw[keep], x[keep], xh[keep], uh[keep]
+    c, hw, x, xh, uh, cx, hx = c[keep], hw[keep], x[keep], xh[keep], uh[keep], cx[keep], hx[keep]
     rx, rxh, ru, lvl, li, depth, cerr = rx[keep], rxh[keep], ru[keep], lvl[keep], li[keep], depth[keep], cerr[keep]
-    is_root = is_root[keep]
-    zc = p.zval(x, xh)
+    is_root, zc, out = is_root[keep], zc[keep], out[keep]
     # Roots' centres were counted non-finite at the cell level already.
     st.nonfinite += int(((~np.isfinite(zc) | ~np.isfinite(cerr)) & ~is_root).sum())
-    slo, shi = widen(c[:, :ns], hw[:, :ns])
-    out = np.zeros(len(c), dtype=bool)
-    non_root = ~is_root
-    if non_root.any():  # roots were tested as whole cells
-        nr = np.nonzero(non_root)[0]
-        out[nr] = out_test(p, slo[nr], shi[nr], zc[nr], rx[nr], rxh[nr], tree)
     n_out = int(out.sum())
     st.out_cells += n_out
     tree.finish(lvl[out])
@@ -278,7 +377,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     at = at[live]
     if not len(live):
         return None
-    c, hw, x, xh, uh = c[live], hw[live], x[live], xh[live], uh[live]
+    c, hw, x, xh, uh, cx, hx = c[live], hw[live], x[live], xh[live], uh[live], cx[live], hx[live]
     rx, rxh, ru, lvl, li, depth = rx[live], rxh[live], ru[live], lvl[live], li[live], depth[live]
     zc, cerr = zc[live], cerr[live]
     st.evaluations += len(c)
@@ -300,7 +399,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     if ref.closed_loop:  # the source successor's whole range, by affine arithmetic, where the box does not decide
         cand = np.nonzero(~exempt & np.isfinite(yh_mag) & (beyond > 0))[0]
         if len(cand):
-            ex, audit = successors.source_exempt(p, c[cand], hw[cand])
+            ex, audit = successors.source_exempt(p, cx[cand], hx[cand])
             exempt[cand[ex]] = True
             tree.wins.exempt.closed_loop += int(ex.sum())
             tree.note_audit(audit)
@@ -312,7 +411,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     at = at[L]
     if not len(L):
         return None
-    c, hw, x, xh, uh, k, y, yh = c[L], hw[L], x[L], xh[L], uh[L], k[L], y[L], yh[L]
+    c, hw, x, xh, uh, k, y, yh, cx, hx = c[L], hw[L], x[L], xh[L], uh[L], k[L], y[L], yh[L], cx[L], hx[L]
     rx, rxh, ru, y_round, yh_round = rx[L], rxh[L], ru[L], y_round[L], yh_round[L]
     lvl, li, depth, zc, cerr, distrust = lvl[L], li[L], depth[L], zc[L], cerr[L], distrust[L]
     ev = _Pair(p, x, k, y, yh, y_round, yh_round)
@@ -382,7 +481,7 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
         hopeful = (ev.room >= dl) & (ev.err <= p.eps - dl) & (ev.zy > dl)
         cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d & hopeful)[0]
         if len(cl):
-            cb, cc, cd, audit = successors.margins(p, c[cl], hw[cl])
+            cb, cc, cd, audit = successors.margins(p, cx[cl], hx[cl])
             tree.note_audit(audit)
             distrust[cl[audit.miss]] = True
             for w, m, new, ok in ((tree.wins.b, mb, cb, 0), (tree.wins.c, mc, cc, 0), (dw, md, cd, 1)):

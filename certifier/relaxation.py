@@ -180,10 +180,11 @@ def linear_bounds_form(net: Network, lo: np.ndarray, hi: np.ndarray, output: int
     return blocked(one, lo, hi)
 
 
-def linear_lower_form(net: Network, form) -> np.ndarray:
-    """A rigorous lower bound of ``net(w)[:, 0]`` over every w of the affine form ``form`` (rows (N, D),
-    ``certifier.affine.Form``): the first layer's pre-activations are bounded from the form itself (its
-    correlations kept), the rest by IBP, then the relaxation is minimised over the form."""
+def linear_lower_form(net: Network, form, sign: float = 1.0) -> np.ndarray:
+    """A rigorous lower bound of ``sign * net(w)[:, 0]`` over every w of the affine form ``form`` (rows
+    (N, D), ``certifier.affine.Form``): the first layer's pre-activations are bounded from the form itself
+    (its correlations kept), the rest by IBP, then the relaxation is minimised over the form (sign -1: an
+    upper bound of the output, negated)."""
     if not supports(net) or not isinstance(net.layers[0], Affine):
         raise ValueError("the linear relaxation needs an affine/ReLU chain starting with an affine layer")
     layers, clamps = _split_tail(net)
@@ -203,11 +204,12 @@ def linear_lower_form(net: Network, form) -> np.ndarray:
         for layer in layers[1:]:
             ins.append((a, b))
             a, b = layer.interval(a, b)
-        lam, const, const_abs, terms, err = _backward(layers, ins, _start(net, c.shape[0], 1.0, 0))
+        lam, const, const_abs, terms, err = _backward(layers, ins, _start(net, c.shape[0], sign, 0))
         val = f.dot(lam).lower()  # rigorous: the minimum of lam . w over the form, rounded down
         bound = _finish(val, np.zeros_like(val), const, const_abs, terms, err)
-        for clamp in clamps:
-            bound = np.clip(bound, float(clamp.low[0]), float(clamp.high[0]))
+        for clamp in clamps:  # monotone: the lower bound of sign * clamp(out), as in _linear_lower
+            lo_c, hi_c = float(clamp.low[0]), float(clamp.high[0])
+            bound = np.clip(bound, lo_c, hi_c) if sign > 0 else np.clip(bound, -hi_c, -lo_c)
         return (bound,)
 
     (out,) = blocked(one, form.c, form.g, form.e)

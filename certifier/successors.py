@@ -48,11 +48,34 @@ def available(p) -> str | None:
         return "the networks are not affine/ReLU chains"
     c = np.r_[(p.target.states.low + p.target.states.high) / 2, (p.source.states.low + p.source.states.high) / 2]
     c = np.r_[c, (p.source.inputs.low + p.source.inputs.high) / 2][None, :]
+    fr = _frame(p)
+    if fr is not None:  # the same centre in the leaves' coordinates (approximately: a probe)
+        c[:, : fr.dim] = c[:, : fr.dim] @ fr.M.T
     try:
         _forms(p, c, np.full_like(c, 1e-3))
     except Exception as exc:  # noqa: BLE001 - any failure of the case's code on forms: not available
         return f"the case's dynamics are not supported by affine arithmetic ({type(exc).__name__}: {exc})"
     return None
+
+
+def _frame(p):
+    """The problem's relation coordinates (``certifier.coordinates.Frame``), None when leaves are boxes of
+    (x, x_hat): then a leaf's rows (centres, half-widths) are in (x, x_hat, u_hat), else in (xi, u_hat)."""
+    return None if p.refine is None else p.refine.frame
+
+
+def _leaf(p, c: np.ndarray, hw: np.ndarray) -> tuple[Form, np.ndarray, np.ndarray]:
+    """(form, lo, hi): the leaves with centres ``c`` and half-widths ``hw`` as affine forms over (x, x_hat,
+    u_hat), one noise symbol per leaf dimension, and a box [lo, hi] holding every point of each (K's
+    relaxation is computed over it): the boxes themselves, or with relation coordinates the
+    parallelepipeds and their (unclipped) bounding boxes."""
+    fr = _frame(p)
+    if fr is None:
+        return (Form.box(c, hw), *widen(c, hw))
+    D = fr.dim
+    lo, hi = fr.boxes(c[:, :D], hw[:, :D])
+    ulo, uhi = widen(c[:, D:], hw[:, D:])
+    return fr.form(c, hw), np.concatenate([lo, ulo], axis=1), np.concatenate([hi, uhi], axis=1)
 
 
 def _interface(p, v: Form, lo: np.ndarray, hi: np.ndarray) -> Form:
@@ -84,8 +107,7 @@ def _forms(p, c: np.ndarray, hw: np.ndarray) -> tuple[Form, Form, Form]:
     """(u, y, y_hat) forms over the leaves with centres ``c`` and half-widths ``hw`` (rows (N, D))."""
     n, nh = p.target.n, p.source.n
     ns = n + nh
-    v = Form.box(c, hw)
-    lo, hi = widen(c, hw)
+    v, lo, hi = _leaf(p, c, hw)
     with np.errstate(all="ignore"):
         u = _interface(p, v, lo, hi)
         y = _as_form(p.target.step(v[:, :n], u, affine.xp), v, (len(c), n))
@@ -151,7 +173,7 @@ class _Noise:
     fuzz: np.ndarray
 
 
-def _points(c: np.ndarray, hw: np.ndarray) -> tuple[np.ndarray, _Noise]:
+def _points(c: np.ndarray, hw: np.ndarray, frame=None) -> tuple[np.ndarray, _Noise]:
     """(points, noise): per row of ``c``, ``hw`` (N, D) and audit point j, the point v = c + hw * noise
     (rows j-major: (P * N, D)), and the noise used (:class:`_Noise`). The computed v_d is within
     u (|v_d| + hw_d) of the exact one, |v_d| <= |c_d| + hw_d, so its noise is within u (|c_d| + 2 hw_d) / hw_d
@@ -159,6 +181,9 @@ def _points(c: np.ndarray, hw: np.ndarray) -> tuple[np.ndarray, _Noise]:
     manifest's steps are at least 2^-900, so 8 u hw does not underflow; if it did, the tolerance would only
     shrink: a miss reported, never one hidden)."""
     eps = _audit_noise(c.shape[1])  # (P, D), computed once per D
+    if frame is not None:  # the points P (c + hw eps) of parallelepipeds, their fuzz through M
+        pts, live, fuzz = frame.points(c, hw, eps)
+        return pts, _Noise(eps, live, fuzz)
     thin = hw <= 2.0**-30 * np.abs(c)
     live = ~thin if thin.any() else None
     noise = eps[:, None, :] if live is None else np.where(live[None], eps[:, None, :], 0.0)  # (P, N or 1, D)
@@ -257,10 +282,10 @@ def _audited_forms(p, c: np.ndarray, hw: np.ndarray, source_only: bool = False):
     n, nh = p.target.n, p.source.n
     ns = n + nh
     t, s = p.target, p.source
-    pts, nz = _points(c, hw)
+    pts, nz = _points(c, hw, _frame(p))
     with np.errstate(all="ignore"):
         if source_only:
-            v = Form.box(c, hw)
+            v = _leaf(p, c, hw)[0]
             fyh = _as_form(s.step(v[:, n:ns], v[:, ns:], affine.xp), v, (len(c), nh))
             yh = s.step(pts[:, n:ns], pts[:, ns:], np)
             gaps = _misses([(fyh, yh, M.case_rounding(yh, pts[:, n:ns], pts[:, ns:]))], nz)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,19 @@ class SystemSpec:
 
 
 @dataclass(frozen=True)
+class Coordinates:
+    """Relation coordinates (format 1.4): the cover's cells are boxes in xi = M v, v = (x, x_hat), and a
+    leaf is the parallelepiped P (xi box) in v. Refused unless M P = I exactly in rational arithmetic of
+    the float64 entries (then P M = I too: M is invertible and P is its exact inverse)."""
+
+    matrix: tuple[tuple[float, ...], ...]
+    inverse: tuple[tuple[float, ...], ...]
+
+    def to_json(self) -> dict:
+        return {"matrix": [list(r) for r in self.matrix], "inverse": [list(r) for r in self.inverse]}
+
+
+@dataclass(frozen=True)
 class Grid:
     """The discretisation: cover steps and the witness set (a grid step over X0, or points)."""
 
@@ -60,6 +74,8 @@ class Grid:
     split_weights: tuple[float, ...] | None = None
     # Adaptive initial cells (format 1.3): the narrowest C2 may split an initial cell into. None: no split.
     min_initial_step: float | None = None
+    # Relation coordinates (format 1.4): cells are boxes in xi = M (x, x_hat). None: cells in (x, x_hat).
+    coordinates: Coordinates | None = None
 
     @property
     def finest_state_step(self) -> float:
@@ -86,6 +102,8 @@ class Grid:
                 out[key] = getattr(self, key)
         if self.split_weights is not None:
             out["split_weights"] = list(self.split_weights)
+        if self.coordinates is not None:
+            out["coordinates"] = self.coordinates.to_json()
         return out
 
 
@@ -231,6 +249,57 @@ def _weights(grid: _Fields) -> tuple[float, ...] | None:
     return tuple(float(a) for a in v)
 
 
+COORDINATE_ENTRY_LIMIT = 2.0**30  # |entries| of grid.coordinates' matrices: far from overflow in any product
+
+
+def _matrix(grid: _Fields, key: str, dim: int) -> tuple[tuple[float, ...], ...]:
+    field_ = f"grid.coordinates.{key}"
+    v = grid.raw(key)
+    if not isinstance(v, list) or len(v) != dim or not all(isinstance(r, list) and len(r) == dim for r in v):
+        raise FormatError(
+            grid.file, field_, f"must be a {dim} x {dim} list of number lists (x, then x_hat), got {_show(v)}"
+        )
+    for i, row in enumerate(v):
+        for j, a in enumerate(row):
+            if not _finite_number(a) or not (a == 0 or 2.0**-30 <= abs(float(a)) <= COORDINATE_ENTRY_LIMIT):
+                raise FormatError(
+                    grid.file,
+                    f"{field_}[{i}][{j}]",
+                    f"must be 0 or a number of magnitude in [2**-30, 2**30], got {_show(a)}",
+                )
+    return tuple(tuple(float(a) for a in row) for row in v)
+
+
+def _coordinates(file: str, grid: _Fields, target: SystemSpec, source: SystemSpec) -> Coordinates | None:
+    """``grid.coordinates``, checked: square matrices over (x, x_hat), M P = I exactly (rational
+    arithmetic on the float64 entries: no error analysis of an approximate inverse is needed), and no
+    coordinate of xi constant on X x X_hat (a cell of width 0 there would hold only a hyperplane)."""
+    c = grid.sub("coordinates", optional=True)
+    if c is None:
+        return None
+    dim = target.states.dim + source.states.dim
+    M, P = _matrix(c, "matrix", dim), _matrix(c, "inverse", dim)
+    Mf = [[Fraction(a) for a in row] for row in M]
+    Pf = [[Fraction(a) for a in row] for row in P]
+    for i in range(dim):
+        for j in range(dim):
+            s = sum(Mf[i][k] * Pf[k][j] for k in range(dim))
+            if s != (1 if i == j else 0):
+                raise FormatError(
+                    file,
+                    "grid.coordinates.inverse",
+                    f"is not the exact inverse of grid.coordinates.matrix: (matrix inverse)[{i}][{j}] = {float(s)!r} "
+                    f"(exactly {s}), not {1 if i == j else 0}",
+                )
+    width = np.r_[target.states.width, source.states.width]
+    for i, row in enumerate(M):
+        if not any(a != 0 and w > 0 for a, w in zip(row, width)):
+            raise FormatError(
+                file, f"grid.coordinates.matrix[{i}]", "is constant on X x X_hat (a coordinate of width 0): refused"
+            )
+    return Coordinates(M, P)
+
+
 MAX_LEVELS = 30  # halvings of a root cell along one dimension, at most
 # The narrowest step or box width nsr grids: every cell width derived from it (a box width over a cell
 # count, halved up to MAX_LEVELS times) stays a normal float64 with 2^53 to spare, so halving is exact
@@ -359,12 +428,13 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
     for key in ("eta", "gamma"):  # the paper's conditions in the report use them
         if training.get(key) is not None and not _finite_number(training[key]):
             raise FormatError(file, f"training.{key}", f"must be a finite number or null, got {_show(training[key])}")
+    target, source = _system(systems.sub("target")), _system(systems.sub("source"))  # type: ignore[arg-type]
     manifest = Manifest(
         case=pair.string("case") or "",
         constants=pair.string("constants") or "",
         source_sha256=_hex(pair, "source_sha256"),
-        target=_system(systems.sub("target")),  # type: ignore[arg-type]
-        source=_system(systems.sub("source")),  # type: ignore[arg-type]
+        target=target,
+        source=source,
         epsilon=top.number("epsilon", positive=True),
         delta=_delta(top),
         grid=Grid(
@@ -377,6 +447,7 @@ def parse_manifest(obj: Any, file: str = "manifest.json") -> Manifest:
             min_input_step=grid.number("min_input_step", positive=True, optional=True),
             split_weights=_weights(grid),
             min_initial_step=grid.number("min_initial_step", positive=True, optional=True),
+            coordinates=_coordinates(file, grid, target, source),
         ),
         model_sha256=_hex(model, "sha256"),
         model_file=model.string("file", optional=True) or "model.onnx",

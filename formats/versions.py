@@ -11,9 +11,9 @@ import warnings
 
 from formats.errors import FormatError
 
-SPEC_VERSION = "1.5"  # docs/certificate-spec.md: the certificate nsr-certify checks
+SPEC_VERSION = "1.6"  # docs/certificate-spec.md: the certificate nsr-certify checks
 MANIFEST_FORMAT = "nsr-manifest"
-MANIFEST_VERSION = "1.3"
+MANIFEST_VERSION = "1.4"
 REPORT_FORMAT = "nsr-report"
 REPORT_VERSION = "1.5"
 MODEL_DOMAIN = "nsr"  # ONNX metadata: nsr.format / nsr.format_version
