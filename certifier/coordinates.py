@@ -140,9 +140,16 @@ class Frame:
         return pts, live, np.concatenate([fx, fu], axis=1)
 
     def half_widths(self, hw: np.ndarray) -> np.ndarray:
-        """An upper bound of the half-widths in v of the bounding box of a leaf with xi half-widths ``hw``
-        (D,), wherever it lies (C0's output slack of the finest leaves)."""
-        return above((np.abs(self.P) @ hw) * (1 + 2 * gamma(self.dim + 2, U)))
+        """An upper bound of the half-widths in (x, x_hat) of every leaf's box (:meth:`boxes`, then
+        :meth:`clipped`) for xi half-widths at most ``hw`` (D,) anywhere in Xi (the cover's reach for z's
+        rounding bound, and C0's output slack of the finest leaves). ``boxes`` is P's interval bound:
+        |P| hw (1 + gamma_D) plus rounding slack of at most (D + 16) u |P| (|xi| + hw) (the ends' widening,
+        the centre's rounding, gamma_(D+5) of the magnitudes, the outward gap), and the clipped box adds
+        a few ulps; this takes 16 (D + 8) u |P| (|xi| + hw), |xi| at most Xi's magnitude."""
+        D = self.dim
+        A = np.abs(self.P)
+        mag = np.maximum(np.abs(self.root.low), np.abs(self.root.high))
+        return above((A @ hw) * (1 + 2 * gamma(D + 2, U)) + 16 * (D + 8) * U * (A @ (mag + hw)))
 
     def to_json(self) -> dict:
         return {"matrix": self.M.tolist(), "inverse": self.P.tolist(), "root": self.root.to_json()}

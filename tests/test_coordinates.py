@@ -263,3 +263,21 @@ def test_the_audit_sees_a_two_faced_case_in_relation_coordinates(cert):
     assert audit.miss.all() and audit.excess[0] > 1e-5
     *_, audit = S.margins(two_faced(0.0), xi, hx)
     assert not audit.miss.any()
+
+
+@pytest.mark.parametrize("low", [0.0, 1e7, -3e5])
+def test_the_cover_reach_bounds_every_leaf_box_far_from_the_origin(low):
+    """``CoordinateCover.r`` (how far z's rounding box must reach, and C0's radii) bounds the half-width of
+    every root leaf's box in (x, x_hat), including its rounding slack, which grows with |xi| (a bound of
+    |P| r alone fell 1.8e-8 short at 1e7: found by review)."""
+    from cases.system import Box
+    from certifier.cover import CoordinateCover
+    from formats.manifest import Coordinates
+
+    X = Box([low], [low + 1.0])
+    fr = C.Frame.of(Coordinates(((1.0, -1.0), (0.0, 1.0)), ((1.0, 1.0), (0.0, 1.0))), X, X, 1e-3)
+    cov = CoordinateCover(fr, 1e-3)
+    idx = np.stack(np.unravel_index(np.arange(cov.grid.size), tuple(cov.grid.counts)), -1)
+    c = cov.grid.centres(idx)
+    _, hw, empty = fr.clipped(*fr.boxes(c, np.full_like(c, cov.grid.radius)))
+    assert cov.r >= hw[~empty].max()
