@@ -168,11 +168,50 @@ def build(
     return model, manifest
 
 
+def sample(model: str | Path, manifest: str | Path, count: int = 1_000_000, seed: int = 0) -> dict:
+    """Claim 3 sampled in float64 on a certificate built here: ``count`` points of R (xi uniform in R's
+    box, a third of each coordinate pushed onto its faces; th, w uniform in X_hat) with random source
+    inputs (a fifth on Uh's faces); counts the points in R, those whose source successor stays in X_hat,
+    and those of them whose successor pair leaves X, the epsilon-band or R (a violation)."""
+    from cases.system import closed_loop_step
+    from certifier.load import load
+    from certifier.problem import plan
+
+    loaded = load(model, manifest)
+    p = plan(loaded, lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k), True)
+    fr, t, s = p.refine.frame, p.target, p.source
+    rng = np.random.default_rng(seed)
+    half = np.array([1 / 4096, 1 / 32, 1 / 256, 1 / 8])
+    w = rng.uniform(-1, 1, (count, 4))
+    w = np.where(rng.random((count, 4)) < 0.3, np.sign(w), w)
+    v = np.c_[rng.uniform(s.states.low, s.states.high, (count, 2)), w * half] @ fr.P.T
+    x, xh = v[:, :4], v[:, 4:]
+    uh = rng.uniform(-1, 1, (count, 1))
+    uh = np.where(rng.random((count, 1)) < 0.2, np.sign(uh), uh)
+    k, y, yh = closed_loop_step(t, s, p.interface, x, xh, uh)
+    in_r = np.all((x >= t.states.low) & (x <= t.states.high), 1) & (p.zval(x, xh) >= 0)
+    in_r &= np.max(np.abs(x[:, :2] - xh), 1) <= p.eps
+    rows = in_r & np.all((yh >= s.states.low) & (yh <= s.states.high), 1)
+    zy = p.zval(y, yh)
+    ok = np.all((y >= t.states.low) & (y <= t.states.high), 1) & (np.max(np.abs(y[:, :2] - yh), 1) <= p.eps)
+    ok &= zy >= 0
+    return {
+        "in_R": int(in_r.sum()),
+        "checked": int(rows.sum()),
+        "violations": int((rows & ~ok).sum()),
+        "min_z_successor": float(zy[rows].min()) if rows.any() else None,
+    }
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", nargs="?", default=str(HERE / "double-pendulum"))
     ap.add_argument("--half-box", type=float, default=0.1)
     ap.add_argument("--initial", type=float, default=0.01)
+    ap.add_argument("--sample", type=int, default=0, metavar="N", help="then sample claim 3 at N points of R")
     args = ap.parse_args()
-    for path in build(args.out, half_box=args.half_box, initial=args.initial):
+    paths = build(args.out, half_box=args.half_box, initial=args.initial)
+    for path in paths:
         print(path)
+    if args.sample:
+        print(sample(*paths, count=args.sample))

@@ -55,24 +55,9 @@ def test_the_relation_network_is_the_two_diamonds_and_a_box_in_xi():
 
 @pytest.mark.parametrize("k_scale", [1.0, 0.5])
 def test_sampled_points_of_r_keep_the_relation_only_with_the_derived_interface(tmp_path, k_scale):
-    from cases.system import closed_loop_step
-
-    p = _problem(B.build(tmp_path, half_box=0.1, initial=0.002, k_scale=k_scale, weights=False))
-    fr, t, s = p.refine.frame, p.target, p.source
-    rng = np.random.default_rng(1)
-    N = 200_000
-    half = np.array([1 / 4096, 1 / 32, 1 / 256, 1 / 8])
-    xi = np.c_[rng.uniform(s.states.low, s.states.high, (N, 2)), rng.uniform(-1, 1, (N, 4)) * half]
-    v = xi @ fr.P.T
-    x, xh = v[:, :4], v[:, 4:]
-    uh = rng.uniform(-1, 1, (N, 1))
-    k, y, yh = closed_loop_step(t, s, p.interface, x, xh, uh)
-    rows = np.all((x >= t.states.low) & (x <= t.states.high), 1) & (p.zval(x, xh) >= 0)
-    rows &= np.all((yh >= s.states.low) & (yh <= s.states.high), 1)
-    ok = np.all((y >= t.states.low) & (y <= t.states.high), 1) & (np.max(np.abs(y[:, :2] - yh), 1) <= p.eps)
-    ok &= p.zval(y, yh) >= 0
-    assert rows.sum() > N // 4
-    assert ok[rows].all() == (k_scale == 1.0)
+    got = B.sample(*B.build(tmp_path, half_box=0.1, initial=0.002, k_scale=k_scale, weights=False), count=200_000)
+    assert got["checked"] > 50_000
+    assert (got["violations"] == 0) == (k_scale == 1.0), got
 
 
 @pytest.mark.parametrize("k_scale", [1.0, 0.5])
