@@ -215,15 +215,16 @@ def out_test(p, lo: np.ndarray, hi: np.ndarray, zc: np.ndarray, rx: np.ndarray, 
     return out
 
 
-def form_drop(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray) -> np.ndarray:
+def form_drop(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray, form=None) -> np.ndarray:
     """Rows (leaves in relation coordinates, state part: xi centres ``cx``, half-widths ``hx``) whose
     parallelepiped misses T: some coordinate of h(x) - h_hat(x_hat), bounded on the leaf's form, lies
     beyond eps by more than rounding on the whole leaf. Only for outputs that are projections (a type:
-    their forms are exact selections of the state's, no case code runs); otherwise none."""
+    their forms are exact selections of the state's, no case code runs); otherwise none. ``form``: the
+    leaves' forms when already built (``ref.frame.form(cx, hx)``)."""
     ct, cs = p.target.output_coords, p.source.output_coords
     if ct is None or cs is None or not len(cx):
         return np.zeros(len(cx), bool)
-    F = ref.frame.form(cx, hx)
+    F = ref.frame.form(cx, hx) if form is None else form
     diff = F[:, list(ct)] - F[:, [ref.n + j for j in cs]]
     with np.errstate(invalid="ignore"):
         gap = np.maximum(diff.lower() - p.eps, -p.eps - diff.upper())
@@ -231,7 +232,7 @@ def form_drop(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray) -> np.ndarray:
     return beyond > 0
 
 
-def form_out(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray, stats: TreeStats) -> np.ndarray:
+def form_out(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray, stats: TreeStats, form=None) -> np.ndarray:
     """Rows (as in :func:`form_drop`) whose parallelepiped holds no point with z >= 0: z's linear
     relaxation maximised over the leaf's form (its first layer's pre-activations from the form itself),
     below -delta. Tried only where z at the form's centre is below -delta (elsewhere no upper bound can
@@ -240,7 +241,7 @@ def form_out(p, ref: Refinement, cx: np.ndarray, hx: np.ndarray, stats: TreeStat
     if not len(cx) or not (ref.linear and supports(p.z)):
         return out
     dl = M.delta(p)
-    F = ref.frame.form(cx, hx)
+    F = ref.frame.form(cx, hx) if form is None else form
     n = ref.n
     zc = p.zval(F.c[:, :n], F.c[:, n:])
     hope = np.nonzero(np.isfinite(zc) & (zc + M.z_rounding(p) + M.arithmetic(zc, dl) < -dl))[0]
@@ -264,13 +265,15 @@ def _state_tests(p, ref: Refinement, cx, hx, c, hw, zc, cerr, tree: TreeStats) -
     allow = M.case_rounding(hx_, x) + M.case_rounding(hxh, xh)
     allow = allow + M.arithmetic(cerr, window, row_max_abs(hx_), row_max_abs(hxh))
     dropped = np.isfinite(cerr) & (cerr > window + allow)
-    if ref.frame is not None:
-        rest = np.nonzero(~dropped)[0]
-        dropped[rest[form_drop(p, ref, cx[rest, :ns], hx[rest, :ns])]] = True
     out = np.zeros(len(c), bool)
     rest = np.nonzero(~dropped)[0]
-    if ref.frame is not None and len(rest):
-        out[rest[form_out(p, ref, cx[rest, :ns], hx[rest, :ns], tree)]] = True
+    if ref.frame is not None and len(rest):  # the leaves' forms, built once for both tests
+        F = ref.frame.form(cx[rest, :ns], hx[rest, :ns])
+        gone = form_drop(p, ref, cx[rest, :ns], hx[rest, :ns], F)
+        dropped[rest[gone]] = True
+        keep = np.nonzero(~gone)[0]
+        rest = rest[keep]
+        out[rest[form_out(p, ref, cx[rest, :ns], hx[rest, :ns], tree, F[keep])]] = True
         rest = rest[~out[rest]]
     if len(rest):
         slo, shi = widen(c[rest, :ns], hw[rest, :ns])
