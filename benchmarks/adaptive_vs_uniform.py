@@ -37,9 +37,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from certifier.engine import Options, cost_of, run  # noqa: E402
 from certifier.load import load  # noqa: E402
 from certifier.problem import write_split_weights  # noqa: E402
+from certifier.run.engine import Options, cost_of, run  # noqa: E402
 from formats.files import write_json_atomic  # noqa: E402
 from formats.versions import MANIFEST_VERSION  # noqa: E402
 

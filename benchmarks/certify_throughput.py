@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from certifier.bounds import lipschitz_bounds
-from certifier.engine import Options, run
+from certifier.bounds.lipschitz import lipschitz_bounds
 from certifier.load import load
 from certifier.problem import build_problem
+from certifier.run.engine import Options, run
 from formats.network import Affine
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -6,7 +6,7 @@ NAME: folders of examples/ (default: demo-adaptive pendulum). The pendulum runs 
 (--source-half, default 0.125: X̂ = X̂0 = [-H, H]^2; 3.2 M evaluations) so that one process finishes in
 about a minute; demo-adaptive runs as shipped. The certifier's code is not changed: the functions of
 each level are wrapped with timers (one BLAS thread and glibc's thresholds raised, as in nsr-certify) (time spent inside a nested timed call counts for the inner level
-only), and the run is nsr-certify's own (``certifier.engine.run``, one in-process worker). Prints, per
+only), and the run is nsr-certify's own (``certifier.run.engine.run``, one in-process worker). Prints, per
 level, CPU seconds and microseconds per C3 evaluation (the report's ``evaluations``: (leaf, input) pairs
 whose K and successors were evaluated), which is what issue 19's "cost per evaluation" is measured in.
 
@@ -34,13 +34,13 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import certifier.bounds.successors as successors  # noqa: E402
 import certifier.checks as checks  # noqa: E402
+import certifier.cover.refine as refine  # noqa: E402
 import certifier.problem as problem  # noqa: E402
-import certifier.refine as refine  # noqa: E402
-import certifier.successors as successors  # noqa: E402
-from certifier.backends import tune_malloc  # noqa: E402
-from certifier.engine import Options, run  # noqa: E402
 from certifier.load import load  # noqa: E402
+from certifier.run.backends import tune_malloc  # noqa: E402
+from certifier.run.engine import Options, run  # noqa: E402
 from formats.files import write_json_atomic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

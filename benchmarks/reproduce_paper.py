@@ -11,7 +11,7 @@ import math
 
 import cases
 from cases.audit import audit_pair
-from certifier.cover import AxisGrid, TCover
+from certifier.cover.grids import AxisGrid, TCover
 
 # As reported in the paper's experiments section: epsilon, eta, gamma, e, e_hat, L_V, L_K, |T_d|.
 REPORTED = {

@@ -125,7 +125,7 @@ def refinement_suggestion(loaded, outcome, report_checks: list[dict]) -> dict | 
     """For a FAIL whose C3 failures are all inconclusive on a manifest without grid.min_* steps: the
     minimum steps that would let the failing cells be split far enough, and the engine's worst-case
     cost of them (root pairs x 2**depth evaluations)."""
-    from certifier.refine import Refinement
+    from certifier.cover.refine import Refinement
 
     m = loaded.manifest
     if m.grid.min_state_step is not None or m.grid.min_input_step is not None:

@@ -16,13 +16,13 @@ import numpy as np
 from cases.audit import audit_system
 from cases.system import System, closed_loop_step
 from certifier import margins as M
-from certifier.bounds import Bounds, lipschitz_bounds
-from certifier.cover import t_cover
+from certifier.bounds.lipschitz import Bounds, lipschitz_bounds
+from certifier.bounds.rows import row_max, row_max_abs, row_min
+from certifier.cover.grids import t_cover
+from certifier.cover.refine import Refinement, refine_block
 from certifier.load import Loaded, with_spec
 from certifier.problem import Problem
-from certifier.refine import Refinement, refine_block
 from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
-from certifier.rows import row_max, row_max_abs, row_min
 from formats.model import clamp_range
 
 
@@ -255,7 +255,7 @@ def _initial_z_bounds(p: Problem, W: np.ndarray, c: np.ndarray, z: np.ndarray, m
     """C2's z margin per (initial cell, witness) where L_z r' does not decide: the lower bound of the
     exact z over {x0} x B(c_k, r'_k) by intervals, then by the linear relaxation (rounded outward, so
     no z rounding term), minus delta and the arithmetic allowance."""
-    from certifier.relaxation import interval_bounds, linear_lower, supports
+    from certifier.bounds.relaxation import interval_bounds, linear_lower, supports
 
     dl = M.delta(p)
     ci, wi = np.nonzero(~(mz > 0) & np.isfinite(z))

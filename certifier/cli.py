@@ -24,7 +24,7 @@ import warnings  # noqa: E402
 import click  # noqa: E402
 from rich.console import Console  # noqa: E402
 
-from certifier.engine import Options  # noqa: E402
+from certifier.run.engine import Options  # noqa: E402
 from formats.errors import ExitCode, exit_codes_help, guarded, make_console  # noqa: E402
 from formats.supervisor import supervise  # noqa: E402
 from formats.versions import SPEC_VERSION  # noqa: E402
@@ -52,7 +52,7 @@ class Progress:
     def __call__(self, done: int, total: int, cells: int) -> None:
         if not self.enabled:
             return
-        from certifier.engine import Rate
+        from certifier.run.engine import Rate
 
         if self.rate is None:
             self.rate = Rate(done, self.clock)
@@ -254,7 +254,7 @@ def complete_verdict(code: int, record: dict) -> bool:
 def _work(model, manifest, json_path, junit_path, opts: Options, quiet: bool, debug: bool, record: dict) -> int:
     """Everything nsr-certify does, in the supervised child (case code runs only here)."""
     from cases.registry import strict_imports
-    from certifier.backends import tune_malloc
+    from certifier.run.backends import tune_malloc
 
     strict_imports()
     tune_malloc()
@@ -268,9 +268,9 @@ def _work(model, manifest, json_path, junit_path, opts: Options, quiet: bool, de
 
 
 def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: bool, record: dict) -> int:
-    from certifier.engine import TooExpensive, run
     from certifier.load import load
     from certifier.report import build_report, summary_lines, write_junit
+    from certifier.run.engine import TooExpensive, run
     from formats.manifest import write_json_atomic
 
     say = (lambda s: None) if quiet else (lambda s: console.print(s, markup=False))
@@ -296,7 +296,7 @@ def _run(console, model, manifest, json_path, junit_path, opts: Options, quiet: 
             console.print(f"nsr-certify: {opt} {path}: {problem}", markup=False)
             return ExitCode.USAGE
     if opts.checkpoint:
-        from certifier.checkpoint import secret
+        from certifier.run.checkpoint import secret
 
         secret()  # a key anyone else could have read or planted is refused before any work (exit 3)
     with warnings.catch_warnings(record=True) as caught:

@@ -16,7 +16,7 @@ from pathlib import Path
 import cases
 from cases.registry import CaseHashMismatch
 from cases.system import Pair, System
-from certifier.cover import Grids
+from certifier.cover.grids import Grids
 from formats.errors import FormatError
 from formats.manifest import Manifest, SystemSpec, read_manifest
 from formats.model import read_model

@@ -4,7 +4,7 @@ Each term is what a cell, an input cell or rounding adds on top of the centre's 
 of them makes the certifier unsound, and the test suite plants a certificate for each that only that
 term catches (tests/test_soundness_terms.py). ``p`` is a ``certifier.problem.Problem``.
 
-Rounding (spec repairs 12 and 13): the networks' evaluation errors come from ``certifier.rounding``
+Rounding (spec repairs 12 and 13): the networks' evaluation errors come from ``certifier.bounds.rounding``
 (derived a priori from the weights); the case's dynamics and outputs, evaluated in float64, are taken
 to be accurate to ``CASE_ULPS`` units in the last place of the largest magnitude that enters or leaves
 them (the assumption the constant audit makes too); the certifier's own few additions and subtractions
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from certifier.rows import row_max, row_max_abs
+from certifier.bounds.rows import row_max, row_max_abs
 from formats.manifest import DELTA_FLOOR  # noqa: F401 - the floor lives with the manifest's validation
 from formats.network import up, widen
 

@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from cases.system import System
-from certifier.bounds import Bounds
-from certifier.cover import AxisGrid, CoordinateCover, Grids, TCover, t_cover
+from certifier.bounds.lipschitz import Bounds
+from certifier.bounds.rounding import Rounding, network_rounding
+from certifier.cover.grids import AxisGrid, CoordinateCover, Grids, TCover, t_cover
+from certifier.cover.refine import Refinement, split_weights
 from certifier.load import Loaded, with_spec
-from certifier.refine import Refinement, split_weights
-from certifier.rounding import Rounding, network_rounding
 from formats.manifest import MAX_LEVELS, MIN_STEP
 from formats.network import Network
 
@@ -210,7 +210,7 @@ def write_split_weights(model, manifest, bounds: str = "closed-loop") -> list[fl
     import json
     from pathlib import Path
 
-    from certifier.bounds import lipschitz_bounds
+    from certifier.bounds.lipschitz import lipschitz_bounds
     from certifier.load import load
     from formats.files import write_json_atomic
 

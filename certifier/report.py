@@ -8,8 +8,8 @@ import platform
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from certifier.engine import Outcome
 from certifier.load import Loaded
+from certifier.run.engine import Outcome
 from formats.errors import printable
 from formats.files import write_bytes_atomic
 from formats.versions import REPORT_FORMAT, REPORT_VERSION

@@ -85,7 +85,7 @@ class Tally:
 @dataclass(frozen=True)
 class FormMiss:
     """A point of a leaf where the case's float64 code left the closed-loop form of one of its functions
-    (``certifier.successors``' audit): the case computes another function under affine forms. Any such
+    (``certifier.bounds.successors``' audit): the case computes another function under affine forms. Any such
     point fails C1; the worst one is reported (largest gap, non-finite values first, ties by the point)."""
 
     function: str  # "f", "f_hat" or "h - h_hat"
@@ -174,7 +174,7 @@ class TreeStats:
         """Count the rows of a ``successors.Audit`` that missed and keep the worst point."""
         import numpy as np
 
-        from certifier.successors import FUNCTIONS
+        from certifier.bounds.successors import FUNCTIONS
 
         rows = np.nonzero(audit.miss)[0]
         self.mismatch += len(rows)

@@ -1,6 +1,6 @@
 """Build examples/demo-adaptive: the shipped demo networks (examples/demo) certified at epsilon = 0.02
 with adaptive cells. No training: the same model.onnx, a manifest with root steps 0.02, minimum steps
-0.0025 and split weights measured by ``certifier.refine.measure_split_weights`` (as nsr-train does).
+0.0025 and split weights measured by ``certifier.cover.refine.measure_split_weights`` (as nsr-train does).
 
 With the closed-loop successor bounds (``--bounds closed-loop``, the default) the root cells pass without
 a split (192,000 evaluations, about 10 s on 2 cores; ``.ci/run`` gates it); the lower bound levels need

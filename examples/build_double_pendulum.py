@@ -46,7 +46,7 @@ import numpy as np
 import cases
 from cases.double_pendulum import TAU, G
 from cases.system import Box
-from certifier.bounds import lipschitz_bounds
+from certifier.bounds.lipschitz import lipschitz_bounds
 from formats.certificate import system_spec, write_certificate
 from formats.files import write_json_atomic
 from formats.manifest import Coordinates, Grid

@@ -2,7 +2,7 @@
 
 The relation and interface are ``cases.pendulum.reference_networks``; the grid is the case's defaults
 (roots 0.05 in the states, 0.1 in the input, halved down to 1/16 of that), the split weights measured by
-``certifier.refine.measure_split_weights`` as nsr-train does. Only adaptive cells with closed-loop
+``certifier.cover.refine.measure_split_weights`` as nsr-train does. Only adaptive cells with closed-loop
 successor bounds certify it (README "Figures"; docs/reproduction.md).
 
 python examples/build_pendulum.py [OUT_DIR] [--half-box H] [--coordinates]   (H: the source box [-H, H]^2,
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import cases
 from cases.pendulum import reference_networks
-from certifier.bounds import lipschitz_bounds
+from certifier.bounds.lipschitz import lipschitz_bounds
 from formats.certificate import write_certificate
 from formats.manifest import Coordinates, Grid
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cases.system import closed_loop_step
-from certifier.bounds import lipschitz_bounds
+from certifier.bounds.lipschitz import lipschitz_bounds
 from certifier.checks import best_witnesses
 from certifier.load import Loaded, with_spec
 from certifier.problem import build_problem

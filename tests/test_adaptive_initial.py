@@ -14,8 +14,8 @@ import pytest
 import cases
 import certifier.checks as C
 from cases.linear import reference_networks
-from certifier.bounds import lipschitz_bounds
-from certifier.cover import AxisGrid
+from certifier.bounds.lipschitz import lipschitz_bounds
+from certifier.cover.grids import AxisGrid
 from certifier.load import load
 from certifier.problem import initial_levels, plan
 from formats.certificate import write_certificate

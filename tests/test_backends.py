@@ -55,11 +55,11 @@ def test_a_worker_with_other_code_is_refused(tmp_path, cluster):
     model, manifest = build_linear(tmp_path)
     with distributed.Client(cluster.scheduler_address, set_as_default=False) as client:
         first = sorted(client.scheduler_info()["workers"])[0]
-        client.run(exec, "import certifier.backends as b; b._OWN[:] = ['other code']", workers=[first])
+        client.run(exec, "import certifier.run.backends as b; b._OWN[:] = ['other code']", workers=[first])
         try:
             code, out = certify(model, manifest, "--cluster", cluster.scheduler_address)
         finally:
-            client.run(exec, "import certifier.backends as b; b._OWN.clear()", workers=[first])
+            client.run(exec, "import certifier.run.backends as b; b._OWN.clear()", workers=[first])
     assert code == 4 and "run other nsr code" in out and "verdict" not in out
 
 
@@ -69,7 +69,7 @@ def test_a_user_case_file_travels_as_bytes(tmp_path, cluster):
     bytes the client sent (checked against the sha256), so it works from any directory or node."""
     import cases
     from cases.linear import reference_networks
-    from certifier.backends import Payload, problem_for
+    from certifier.run.backends import Payload, problem_for
     from formats.certificate import write_certificate
     from formats.manifest import Grid
 
@@ -83,7 +83,7 @@ def test_a_user_case_file_travels_as_bytes(tmp_path, cluster):
     code, out = certify(model, manifest, "--cluster", cluster.scheduler_address, "--quiet")
     assert code == 0, out
     # The mechanism itself: with the original file gone, a worker still builds the problem.
-    from certifier.backends import own_fingerprint
+    from certifier.run.backends import own_fingerprint
 
     data = (folder / "case.py").read_bytes()
     import hashlib
@@ -107,9 +107,9 @@ def test_a_user_case_file_travels_as_bytes(tmp_path, cluster):
 def test_a_killed_worker_does_not_change_the_report(tmp_path, cluster):
     """One worker is killed (SIGKILL, by its pid) after the third block finished: Dask reruns its tasks
     elsewhere (each carries the whole payload) and the report is the local one."""
-    from certifier.engine import Options, run
     from certifier.load import load
     from certifier.report import build_report
+    from certifier.run.engine import Options, run
 
     model, manifest = build_linear(tmp_path, grid=COARSE)
     local = build_report(load(model, manifest), run(load(model, manifest), Options(workers=1, chunk_size=500)), {})

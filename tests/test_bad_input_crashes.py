@@ -27,7 +27,7 @@ from onnx import helper
 import cases
 from cases.linear import reference_networks
 from certifier.cli import main
-from certifier.cover import TCover
+from certifier.cover.grids import TCover
 from formats.certificate import system_spec, write_certificate
 from formats.manifest import Grid
 from formats.model import build_model

@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from certifier.bounds import lipschitz_bounds
+from certifier.bounds.lipschitz import lipschitz_bounds
 from formats.network import mlp
 
 

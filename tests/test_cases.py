@@ -121,10 +121,10 @@ def test_demo_reference_interface_certifies_on_the_default_grid():
     """A valid relation exists for the demo (R = T with the cancellation interface), with margin:
     C3 holds on the default grid even with L_K three times the interface's true constant."""
     from cases import demo
+    from certifier.bounds.rounding import NetworkRounding, Rounding
     from certifier.checks import c3_result, merge_blocks, step_block
-    from certifier.cover import AxisGrid, TCover, witnesses
+    from certifier.cover.grids import AxisGrid, TCover, witnesses
     from certifier.problem import Problem
-    from certifier.rounding import NetworkRounding, Rounding
 
     pair = cases.load("demo")
     t, s = pair.target, pair.source

@@ -12,8 +12,8 @@ from conftest import COARSE, build_linear
 from onnx import numpy_helper
 
 from certifier.cli import main
-from certifier.engine import Options, run
 from certifier.load import load
+from certifier.run.engine import Options, run
 
 
 def certify(model, manifest, **opts):
@@ -53,7 +53,7 @@ def test_shipped_examples_still_pin_their_case_files(name):
     gate (demo, demo-adaptive) and the benchmark (pendulum)."""
     from pathlib import Path
 
-    from certifier.engine import check_c0, check_c1
+    from certifier.run.engine import check_c0, check_c1
 
     root = Path(__file__).resolve().parents[1] / "examples" / name
     loaded = load(root / "model.onnx", root / "manifest.json")
@@ -338,7 +338,7 @@ def test_cover_sizes_do_not_overflow_and_huge_grids_are_refused():
     """The paper's vehicle grid has ~5e21 cells: counted exactly (no int64 wrap-around, which would
     make the cost check pass), and refused by --max-pairs."""
     import cases
-    from certifier.cover import TCover
+    from certifier.cover.grids import TCover
 
     pair = cases.load("vehicle")
     tc = TCover(pair.target, pair.source, 0.002, 0.02)
@@ -402,7 +402,7 @@ def test_nan_found_by_the_audit_refutes_the_constant(tmp_path, where):
 def test_onnxruntime_disagreement_is_bad_input(linear_cert, monkeypatch):
     """If onnxruntime computes something else than nsr's reading of the graph, the file means
     something nsr does not understand: refused as bad input, never certified."""
-    import certifier.crosscheck as X
+    import certifier.run.crosscheck as X
     from formats.errors import FormatError
 
     real = X.onnxruntime_forward

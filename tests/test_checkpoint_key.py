@@ -19,8 +19,8 @@ import pytest
 from click.testing import CliRunner
 from conftest import build_linear
 
-from certifier.checkpoint import KEY_NAME, key_folder, secret
 from certifier.cli import main
+from certifier.run.checkpoint import KEY_NAME, key_folder, secret
 from formats.errors import FormatError
 
 

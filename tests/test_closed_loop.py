@@ -1,4 +1,4 @@
-"""Affine arithmetic and closed-loop successor bounds (certifier.affine, certifier.successors).
+"""Affine arithmetic and closed-loop successor bounds (certifier.bounds.affine, certifier.bounds.successors).
 
 Every bound is checked against dense samples of the exact quantity it encloses: forms of random
 expressions, the linear bounds of K, z's relaxation over a form, and the closed-loop successors of
@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 import cases
-from certifier import affine
-from certifier import successors as S
-from certifier.affine import Form, Unsupported
-from certifier.relaxation import linear_bounds_form, linear_lower_form
+from certifier.bounds import affine
+from certifier.bounds import successors as S
+from certifier.bounds.affine import Form, Unsupported
+from certifier.bounds.relaxation import linear_bounds_form, linear_lower_form
 from formats.network import Clamp, Network, mlp
 
 
@@ -77,7 +77,7 @@ def test_a_forms_radius_holds_the_exact_sum_whatever_order_numpy_adds_in(k):
     radius had) was not an upper bound; the exact sum (fractions) must never exceed the bound."""
     from fractions import Fraction
 
-    from certifier.affine import Form, U
+    from certifier.bounds.affine import Form, U
 
     order, k = ("F", 12) if k == "F" else ("C", k)
     small = U * (1 - 2.0**-20)
@@ -152,7 +152,7 @@ def test_relaxation_over_a_form_bounds_the_network_on_the_form():
 
 def _problem(case: str, **net_kw):
     """A Problem for a case with its hand-written networks (pendulum) or the shipped demo networks."""
-    from certifier.bounds import lipschitz_bounds
+    from certifier.bounds.lipschitz import lipschitz_bounds
     from certifier.problem import Problem
 
     pair = cases.load(case)
@@ -257,8 +257,8 @@ def _build_pendulum(tmp_path, **kw):
 def test_pendulum_certifies_with_closed_loop_successors(tmp_path):
     """The sim-to-real pendulum on a small source box ([-0.03, 0.03]^2, the case's grid) passes, and the
     closed loop decided (d) and (c) on leaves no other bound could (the full box: examples/pendulum)."""
-    from certifier.engine import Options, run
     from certifier.load import load
+    from certifier.run.engine import Options, run
 
     out = run(load(*_build_pendulum(tmp_path, half_box=0.03)), Options(workers=1))
     assert [c.passed for c in out.checks] == [True] * 4, [c.reasons for c in out.checks]
@@ -272,7 +272,7 @@ def test_closed_loop_decides_pendulum_leaves_the_other_bounds_cannot():
     closed-loop level passes most of them: the cancellation kept is what certifies the pair."""
     import dataclasses
 
-    from certifier.refine import _check_leaves
+    from certifier.cover.refine import _check_leaves
     from certifier.results import StepResult, TreeStats
 
     base = _problem("pendulum")
@@ -302,8 +302,8 @@ def test_closed_loop_decides_pendulum_leaves_the_other_bounds_cannot():
 def test_a_false_pendulum_certificate_fails_with_a_counterexample(tmp_path):
     """An interface whose gains are 20% short does not cancel the mismatch: FAIL, with violated (d)
     rows (genuine counterexamples at leaf centres), whatever the closed loop bounds."""
-    from certifier.engine import Options, run
     from certifier.load import load
+    from certifier.run.engine import Options, run
 
     out = run(load(*_build_pendulum(tmp_path, half_box=0.03, levels=2, k_scale=0.8)), Options(workers=1))
     c3 = out.checks[-1]

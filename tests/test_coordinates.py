@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from certifier import coordinates as C
+from certifier.cover import coordinates as C
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))
@@ -27,7 +27,7 @@ from build_pendulum import RELATION_INVERSE, RELATION_MATRIX, build  # noqa: E40
 
 
 def _problem(paths):
-    from certifier.bounds import lipschitz_bounds
+    from certifier.bounds.lipschitz import lipschitz_bounds
     from certifier.load import load
     from certifier.problem import plan
 
@@ -143,7 +143,7 @@ def test_every_point_of_the_boxes_lies_in_a_kept_cell_whose_leaf_holds_it(cert):
 
 def test_a_cover_that_loses_a_cell_is_caught(cert, monkeypatch):
     """The test above goes red when the cover drops one cell (the plant: the check is not vacuous)."""
-    from certifier.cover import CoordinateCover
+    from certifier.cover.grids import CoordinateCover
 
     honest = CoordinateCover.cells
 
@@ -175,7 +175,7 @@ def test_form_drop_and_out_never_remove_a_point_of_t_or_with_z_at_least_zero(cer
     """Leaves near R's faces at several depths: every leaf the form's drop test removes has no sampled
     point in T, every leaf its out test removes none with z >= 0 (and both remove many). Planted: the out
     test's bound without its sign reversal (a lower bound taken as the upper) removes leaves with z >= 0."""
-    from certifier import refine as R
+    from certifier.cover import refine as R
     from certifier.results import TreeStats
 
     if plant:
@@ -206,8 +206,8 @@ def test_form_drop_and_out_never_remove_a_point_of_t_or_with_z_at_least_zero(cer
 
 def test_a_false_pendulum_certificate_fails_in_error_coordinates(tmp_path):
     """An interface 20% short fails with violated (d) rows in xi = (x_hat, x - x_hat) too."""
-    from certifier.engine import Options, run
     from certifier.load import load
+    from certifier.run.engine import Options, run
 
     out = run(load(*build(tmp_path, half_box=0.03, levels=3, coordinates="error", k_scale=0.8)), Options(workers=1))
     c3 = out.checks[-1]
@@ -242,7 +242,7 @@ def test_the_audit_sees_a_two_faced_case_in_relation_coordinates(cert):
     points is a miss; without it none."""
     import dataclasses
 
-    from certifier import successors as S
+    from certifier.bounds import successors as S
 
     p = _problem(cert)
     honest = p.target.step_fn
@@ -271,7 +271,7 @@ def test_the_cover_reach_bounds_every_leaf_box_far_from_the_origin(low):
     every root leaf's box in (x, x_hat), including its rounding slack, which grows with |xi| (a bound of
     |P| r alone fell 1.8e-8 short at 1e7: found by review)."""
     from cases.system import Box
-    from certifier.cover import CoordinateCover
+    from certifier.cover.grids import CoordinateCover
     from formats.manifest import Coordinates
 
     X = Box([low], [low + 1.0])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cases
-from certifier.cover import AxisGrid, TCover
+from certifier.cover.grids import AxisGrid, TCover
 
 
 def kept(tc: TCover, chunk: int = 4096) -> np.ndarray:

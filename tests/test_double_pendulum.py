@@ -21,7 +21,7 @@ import build_double_pendulum as B  # noqa: E402
 
 
 def _problem(paths):
-    from certifier.bounds import lipschitz_bounds
+    from certifier.bounds.lipschitz import lipschitz_bounds
     from certifier.load import load
     from certifier.problem import plan
 
@@ -64,7 +64,7 @@ def test_sampled_points_of_r_keep_the_relation_only_with_the_derived_interface(t
 def test_c3_on_roots_through_the_relations_centre(tmp_path, k_scale):
     """Every (root, input) pair through R's centre at th, w = 0.025 passes C3 (the derived interface), and
     fails with the planted one, with violated rows."""
-    from certifier.refine import _check_leaves
+    from certifier.cover.refine import _check_leaves
     from certifier.results import StepResult, TreeStats
 
     p = _problem(B.build(tmp_path, half_box=0.1, initial=0.002, k_scale=k_scale))

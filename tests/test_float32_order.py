@@ -26,8 +26,8 @@ from test_model_strict import f32, model_of, refused
 
 from cases.linear import reference_networks
 from cases.system import Box
+from certifier.bounds.rounding import analyse
 from certifier.cli import main
-from certifier.rounding import analyse
 from formats.errors import FormatError
 from formats.manifest import MAX_COORDINATE, parse_manifest
 from formats.model import build_model, onnxruntime_forward, parse_model
@@ -338,9 +338,9 @@ def test_fuzz_scaled_forms_are_refused_or_agree_with_onnxruntime_at_every_corner
 
 def test_the_cross_check_also_runs_the_graph_as_written(linear_cert, monkeypatch):
     """A file whose unoptimised graph (ORT_DISABLE_ALL) means something else is caught too."""
-    import certifier.crosscheck as X
-    from certifier.engine import Options, run
+    import certifier.run.crosscheck as X
     from certifier.load import load
+    from certifier.run.engine import Options, run
 
     real = X.onnxruntime_forward
 

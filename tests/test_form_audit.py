@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from certifier import successors as S
+from certifier.bounds import successors as S
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,8 +58,8 @@ def _certificate(tmp_path, amplitude: float):
 
 
 def _run(paths):
-    from certifier.engine import Options, run
     from certifier.load import load
+    from certifier.run.engine import Options, run
 
     return run(load(*paths), Options(workers=1))
 

@@ -58,9 +58,9 @@ SEARCH_RTOL = 1e-3
 
 
 def stable_report() -> dict:
-    from certifier.engine import Options, run
     from certifier.load import load
     from certifier.report import build_report
+    from certifier.run.engine import Options, run
 
     loaded = load(ROOT / "examples" / "linear" / "model.onnx", ROOT / "examples" / "linear" / "manifest.json")
     report = build_report(loaded, run(loaded, Options(workers=1)), {})

@@ -22,8 +22,8 @@ from conftest import build_linear
 import cases
 from cases.linear import reference_networks
 from certifier.cli import main
-from certifier.engine import Options, run
 from certifier.load import load
+from certifier.run.engine import Options, run
 from formats.certificate import write_certificate
 from formats.manifest import Grid
 
@@ -190,7 +190,7 @@ def test_delta_below_the_floor_is_refused(tmp_path, delta):
 
 def test_cells_cover_the_box_despite_rounded_centres():
     """The half-width is widened by a few ulps, so the cells around the float64 centres cover the box."""
-    from certifier.cover import AxisGrid
+    from certifier.cover.grids import AxisGrid
 
     box = cases.Box([0.1, -3.3], [0.7, 1e6 + 0.3])
     g = AxisGrid.over(box, 0.0137)
@@ -211,7 +211,7 @@ def test_output_coordinates_cannot_be_declared_apart_from_the_output():
         dataclasses.replace(lin, output_coords=(0,))
     hand = dataclasses.replace(lin, output_fn=lambda x, xp: x[:, 1:2])  # really the second coordinate
     assert hand.output_coords is None
-    from certifier.cover import TCover
+    from certifier.cover.grids import TCover
 
     assert TCover(hand, cases.load("linear").source, 0.05, 0.1).mode == "filter"
     with pytest.raises(ValueError, match="distinct and in 0..1"):
@@ -291,7 +291,7 @@ def test_a_vacuous_pass_is_said_loudly(linear_cert, tmp_path):
 def test_a_small_difference_in_z_is_caught_whatever_the_scale(linear_cert, monkeypatch):
     """The old tolerance was 1e-4 (1 + max |output|): a z off by 1e-5 passed. Now each output is
     compared with its own a priori bound."""
-    import certifier.crosscheck as X
+    import certifier.run.crosscheck as X
     from formats.errors import FormatError
 
     real = X.onnxruntime_forward
@@ -308,7 +308,7 @@ def test_a_small_difference_in_z_is_caught_whatever_the_scale(linear_cert, monke
 def test_onnxruntime_is_compared_where_the_checks_look(linear_cert, monkeypatch):
     """A disagreement only at the first T-cover cell centre: random points miss it, the sample of the
     checked points does not."""
-    import certifier.crosscheck as X
+    import certifier.run.crosscheck as X
     from formats.errors import FormatError
 
     loaded = load(*linear_cert)
@@ -334,7 +334,7 @@ def test_onnxruntime_is_compared_where_the_checks_look(linear_cert, monkeypatch)
 
 
 def X_bounds(loaded):
-    from certifier.bounds import lipschitz_bounds
+    from certifier.bounds.lipschitz import lipschitz_bounds
 
     return lipschitz_bounds(loaded.z), lipschitz_bounds(loaded.k)
 

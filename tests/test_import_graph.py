@@ -1,6 +1,7 @@
 """The certifier's modules import in one direction (issue 19): no cycle among certifier/, counting the
 imports inside functions too (a cycle there is one a call can still trip over, and it hides where a
-concept lives). The problem the checks run on sits below the checks, the engine and the backends."""
+concept lives), and its subpackages are layers: ``bounds`` (networks and dynamics over a cell) below
+``cover`` (the cells) below the checks, below ``run`` (how the checks are run)."""
 
 from __future__ import annotations
 
@@ -10,19 +11,50 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "certifier"
 
 
-def imports_of(path: Path) -> set[str]:
-    """The certifier modules that ``path`` imports anywhere in its code (module names without the package)."""
-    names = {p.stem for p in PACKAGE.glob("*.py")}
+def module_name(path: Path) -> str:
+    """``certifier/cover/refine.py`` -> ``cover.refine``; a package's ``__init__`` is the package."""
+    parts = path.relative_to(PACKAGE).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def modules() -> dict[str, Path]:
+    found = {module_name(p): p for p in PACKAGE.rglob("*.py")}
+    found.pop("", None)
+    return found
+
+
+def imports_of(path: Path, names: set[str]) -> set[str]:
+    """The certifier modules that ``path`` imports anywhere in its code (names as ``module_name`` gives)."""
     found: set[str] = set()
+
+    def add(dotted: str) -> None:
+        # the longest known module that ``dotted`` names or lies in
+        parts = dotted.split(".")
+        for k in range(len(parts), 0, -1):
+            if ".".join(parts[:k]) in names:
+                found.add(".".join(parts[:k]))
+                return
+
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.ImportFrom) and node.module:
-            if node.module == "certifier":
-                found.update(a.name for a in node.names if a.name in names)
-            elif node.module.startswith("certifier."):
-                found.add(node.module.split(".")[1])
+            if node.module == "certifier" or node.module.startswith("certifier."):
+                base = node.module[len("certifier.") :] if node.module != "certifier" else ""
+                for a in node.names:
+                    full = f"{base}.{a.name}" if base else a.name
+                    if full in names:
+                        found.add(full)
+                    elif base:
+                        add(base)
         elif isinstance(node, ast.Import):
-            found.update(a.name.split(".")[1] for a in node.names if a.name.startswith("certifier."))
-    return found - {path.stem}
+            for a in node.names:
+                if a.name.startswith("certifier."):
+                    add(a.name[len("certifier.") :])
+    return found - ({module_name(path)} if path.is_relative_to(PACKAGE) else set())
+
+
+def graph() -> dict[str, set[str]]:
+    mods = modules()
+    return {name: imports_of(path, set(mods)) for name, path in mods.items()}
 
 
 def cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -49,10 +81,40 @@ def cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_the_certifier_has_no_import_cycle():
-    graph = {p.stem: imports_of(p) for p in PACKAGE.glob("*.py")}
-    assert graph["engine"] and "problem" in graph["checks"]  # the graph is read (not empty by a bug)
-    found = cycle(graph)
+    g = graph()
+    assert g["run.engine"] and "problem" in g["checks"] and "bounds.affine" in g["cover.coordinates"]  # read, not empty
+    found = cycle(g)
     assert found is None, "import cycle: " + " -> ".join(found)
+
+
+# What each layer may import besides itself: the spec's terms (margins) and the results' types sit beside the layers.
+LAYERS = {
+    "bounds": {"margins"},
+    "cover": {"bounds", "margins", "results"},
+    "run": {"bounds", "cover", "margins", "results", "problem", "checks", "load"},
+}
+
+
+def test_the_subpackages_are_layers():
+    g = graph()
+    assert {n.split(".")[0] for n in g if "." in n} == set(LAYERS)  # every subpackage has its rule
+    for name, imported in g.items():
+        layer = name.split(".")[0]
+        if layer not in LAYERS or name == layer:
+            continue
+        wrong = {m for m in imported if m.split(".")[0] not in LAYERS[layer] | {layer}}
+        assert not wrong, f"certifier.{name} imports {sorted(wrong)}, above its layer"
+
+
+def test_imports_are_resolved_to_modules(tmp_path):
+    """The reader itself: the forms of import the code uses name the module they load."""
+    src = tmp_path / "x.py"
+    src.write_text(
+        "from certifier.cover import refine as R\nfrom certifier import margins\nimport certifier.bounds.rows\n"
+        "def f():\n    from certifier.run.engine import run\n    from certifier.bounds.affine import Form\n"
+    )
+    names = set(modules())
+    assert imports_of(src, names) == {"cover.refine", "margins", "bounds.rows", "run.engine", "bounds.affine"}
 
 
 def test_a_cycle_is_found():

@@ -8,7 +8,7 @@ import sys
 import formats, cases, certifier, simulate
 import formats.manifest, formats.model, formats.certificate, formats.network
 import cases.audit, cases.cli, cases.demo, cases.linear, cases.vehicle, cases.double_pendulum
-import certifier.load, certifier.bounds, certifier.cover, certifier.checks, certifier.engine
+import certifier.load, certifier.bounds.lipschitz, certifier.cover.grids, certifier.checks, certifier.run.engine
 import certifier.report, certifier.cli
 import simulate.run, simulate.cli
 for name in cases.BUILTIN:

@@ -7,7 +7,7 @@ import ctypes
 
 import pytest
 
-from certifier.backends import tune_malloc
+from certifier.run.backends import tune_malloc
 
 
 def _has_glibc_mallopt() -> bool:

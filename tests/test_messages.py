@@ -17,9 +17,9 @@ from conftest import build_linear
 
 from certifier import margins as M
 from certifier.advice import row_advice
-from certifier.engine import Options, Rate, run
 from certifier.load import load
 from certifier.report import build_report, summary_lines, write_junit
+from certifier.run.engine import Options, Rate, run
 
 COARSE = {"state_step": 0.1, "input_step": 0.1, "initial_step": 0.1}
 SLAB = [[c, 0.0] for c in np.linspace(-0.49, 0.49, 50).tolist()]  # witnesses on the slab z = 0.005 - |q|
@@ -101,7 +101,7 @@ def test_uniform_inconclusive_fail_names_the_setting_and_suggests_min_steps(unif
     assert rows and all(a["term"] in ("output_radius", "z_radius") for a in rows)
     assert all("grid.state_step (0.1)" in a["setting"] and "tighter K" in a["setting"] for a in rows)
     (sugg,) = [a for a in advice if a["setting"] == "grid.min_state_step, grid.min_input_step"]
-    from certifier.refine import Refinement
+    from certifier.cover.refine import Refinement
 
     g, m = loaded.grids, loaded.manifest
     grid = dataclasses.replace(m.grid, min_state_step=sugg["min_state_step"], min_input_step=sugg["min_input_step"])

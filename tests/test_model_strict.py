@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from onnx import TensorProto, helper, numpy_helper
 
 from cases.system import Box
-from certifier.rounding import analyse
+from certifier.bounds.rounding import analyse
 from formats.errors import FormatError
 from formats.model import build_model, clamp_range, inward_float32, onnxruntime_forward, parse_model
 from formats.network import mlp
@@ -326,7 +326,7 @@ def test_fuzz_either_refused_or_agreeing_with_onnxruntime_within_the_float32_bou
         try:
             zo, ko = onnxruntime_forward(data, pts[:, :1], pts[:, 1:2], pts[:, 2:3], level)
         except Exception:
-            return  # nsr refuses what onnxruntime cannot run (certifier.crosscheck: bad input)
+            return  # nsr refuses what onnxruntime cannot run (certifier.run.crosscheck: bad input)
         assert zn.shape == zo.shape and kn.shape == ko.shape
         assert np.all(np.abs(zn - zo) <= rz.deployed), (level, np.max(np.abs(zn - zo)), rz.deployed)
         assert np.all(np.abs(kn - ko) <= rk.deployed), (level, np.max(np.abs(kn - ko)), rk.deployed)

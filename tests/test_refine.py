@@ -13,10 +13,10 @@ import pytest
 from click.testing import CliRunner
 from conftest import build_linear
 
+from certifier.bounds.relaxation import interval_bounds, linear_lower, linear_range
 from certifier.cli import main
-from certifier.engine import Options, run
 from certifier.load import load
-from certifier.relaxation import interval_bounds, linear_lower, linear_range
+from certifier.run.engine import Options, run
 from formats.network import Clamp, Network, mlp
 
 
@@ -79,8 +79,8 @@ def test_leaves_tile_their_roots():
     """Children halve one dimension each time (also several times at once): their boxes lie in the
     parent's and their volumes add up to it."""
     from cases.system import Box
-    from certifier.cover import AxisGrid
-    from certifier.refine import Refinement
+    from certifier.cover.grids import AxisGrid
+    from certifier.cover.refine import Refinement
     from formats.manifest import Grid
 
     sg = AxisGrid.over(Box([0.0, -1.0, 2.0], [1.0, 1.0, 2.5]), 0.1)
@@ -144,8 +144,8 @@ def test_a_certificate_false_between_two_leaves_fails(tmp_path, monkeypatch):
     worst = res.worst["c_output"]["inconclusive"][0]
     assert abs(worst["x"][0]) <= worst["half_widths"][0] + 1e-12  # a leaf touching p = 0
 
+    import certifier.cover.refine as R
     import certifier.margins as M
-    import certifier.refine as R
 
     monkeypatch.setattr(R, "interval_bounds", lambda net, lo, hi: (net.forward((lo + hi) / 2),) * 2)
     monkeypatch.setattr(R, "linear_range", lambda net, lo, hi: (net.forward((lo + hi) / 2),) * 2)

@@ -14,8 +14,8 @@ import pytest
 from conftest import COARSE, build_linear
 
 import certifier.margins as M
-from certifier.engine import Options, run
 from certifier.load import load
+from certifier.run.engine import Options, run
 
 REAL = {name: getattr(M, name) for name in ("step_radii",)}
 

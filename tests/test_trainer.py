@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import cases  # noqa: E402
-from certifier.bounds import lipschitz_bounds  # noqa: E402
+from certifier.bounds.lipschitz import lipschitz_bounds  # noqa: E402
 from formats.model import build_model, onnxruntime_forward, parse_model  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 from trainer.nets import Net  # noqa: E402

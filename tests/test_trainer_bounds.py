@@ -18,9 +18,9 @@ torch = pytest.importorskip("torch")
 import cases  # noqa: E402
 import trainer.train as T  # noqa: E402
 from cases.system import closed_loop_step  # noqa: E402
-from certifier import successors  # noqa: E402
-from certifier.bounds import lipschitz_bounds  # noqa: E402
-from certifier.relaxation import linear_lower  # noqa: E402
+from certifier.bounds import successors  # noqa: E402
+from certifier.bounds.lipschitz import lipschitz_bounds  # noqa: E402
+from certifier.bounds.relaxation import linear_lower  # noqa: E402
 from trainer.bounds import leaf_bounds  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 

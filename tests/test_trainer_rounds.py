@@ -15,8 +15,8 @@ pytest.importorskip("torch")
 
 import cases  # noqa: E402
 import trainer.train as T  # noqa: E402
-from certifier.engine import check_c0  # noqa: E402
 from certifier.load import load  # noqa: E402
+from certifier.run.engine import check_c0  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 from trainer.export import export  # noqa: E402
 
@@ -53,7 +53,7 @@ def test_a_round_on_the_worker_pool_is_the_round_in_process(tmp_path, monkeypatc
     in the same order, and the pool did run."""
     quick = {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05, "chunk_size": 300, "workers": 2}
 
-    import certifier.backends as B
+    import certifier.run.backends as B
 
     real, real_pool, pools = T.Trainer._round_blocks, B.local_pool, []
 
@@ -158,7 +158,7 @@ def test_a_broken_round_pool_writes_the_best_attempt_and_exits_4(tmp_path, monke
 
     from click.testing import CliRunner
 
-    import certifier.backends as B
+    import certifier.run.backends as B
     from trainer.cli import main
 
     def broken(*a, **k):

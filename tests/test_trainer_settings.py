@@ -17,7 +17,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import cases  # noqa: E402
-from certifier.bounds import lipschitz_bounds  # noqa: E402
+from certifier.bounds.lipschitz import lipschitz_bounds  # noqa: E402
 from formats.errors import FormatError  # noqa: E402
 from trainer.config import SettingError, load_config  # noqa: E402
 from trainer.guess import linear_guess  # noqa: E402

@@ -1,11 +1,11 @@
 """The certifier's closed-loop bounds of a leaf box, in torch, so that training can push them.
 
-The certifier decides a C3 leaf at its closed-loop level (``certifier.successors``) from
+The certifier decides a C3 leaf at its closed-loop level (``certifier.bounds.successors``) from
 
 * K's linear relaxation over the leaf (CROWN-style: interval pre-activation bounds, ReLUs relaxed with
-  the slopes of ``certifier.relaxation``), turned into an affine form over the leaf's own noise
+  the slopes of ``certifier.bounds.relaxation``), turned into an affine form over the leaf's own noise
   symbols, its gap and float32 error in the remainder, then K's clamps;
-* the case's own ``step`` and ``output`` evaluated on affine forms (``certifier.affine``);
+* the case's own ``step`` and ``output`` evaluated on affine forms (``certifier.bounds.affine``);
 * z's linear relaxation minimised over the successor form (first layer from the form itself);
 * z's linear relaxation maximised over the leaf box (the leaf is out of R when it is below -delta).
 
@@ -14,7 +14,7 @@ networks' parameters, in real arithmetic: without the certifier's outward roundi
 float64 roundoff, which the box losses' room covers), so each bound here equals the certifier's up to
 that rounding (``tests/test_trainer_bounds.py`` compares them on every shipped pair). A box whose
 losses are zero with that room is a leaf the certifier's closed-loop level passes. A case whose code
-affine arithmetic does not model raises ``certifier.affine.Unsupported`` here as there.
+affine arithmetic does not model raises ``certifier.bounds.affine.Unsupported`` here as there.
 
 Networks are read as the chain they export to: the trainer's :class:`trainer.nets.Net` (an MLP on
 normalised inputs plus an affine skip path, then clamps) and :class:`trainer.nets.PolytopeZ` (its
@@ -28,12 +28,12 @@ from dataclasses import dataclass
 
 import torch
 
-from certifier.affine import Unsupported, _axis, _Namespace
+from certifier.bounds.affine import Unsupported, _axis, _Namespace
 
 
 class TForm:
     """An affine form over torch tensors: { c + g . eps + t : eps in [-1, 1]^k, |t| <= e }, as
-    ``certifier.affine.Form`` with the same operations and linearisations, without outward rounding."""
+    ``certifier.bounds.affine.Form`` with the same operations and linearisations, without outward rounding."""
 
     __slots__ = ("c", "g", "e")
 
@@ -88,7 +88,7 @@ class TForm:
             raise Unsupported(f"operand of type {type(v).__name__}") from exc
         return TForm(a, torch.zeros((*a.shape, self.k), dtype=a.dtype, device=a.device), torch.zeros_like(a))
 
-    # The operations mirror certifier.affine.Form's, term for term, less the rounding slack.
+    # The operations mirror certifier.bounds.affine.Form's, term for term, less the rounding slack.
     __array_ufunc__ = None
 
     def __add__(self, other) -> TForm:
@@ -305,7 +305,7 @@ class Chain:
 
     def backward(self, pres: list, lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """A linear lower bound ``lam_in . v + const`` of ``lam . body(v)`` (body: before the clamps),
-        valid where every ReLU input lies in ``pres``; the ReLU slopes of certifier.relaxation."""
+        valid where every ReLU input lies in ``pres``; the ReLU slopes of certifier.bounds.relaxation."""
         const = torch.zeros(lam.shape[0], dtype=lam.dtype, device=lam.device)
         for i in reversed(range(len(self.layers))):
             W, b = self.layers[i]
@@ -369,7 +369,7 @@ def z_upper_box(z, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
 
 
 def z_lower_form(z, f: TForm) -> torch.Tensor:
-    """z's linear relaxation minimised over the form (``certifier.relaxation.linear_lower_form``)."""
+    """z's linear relaxation minimised over the form (``certifier.bounds.relaxation.linear_lower_form``)."""
     ch = Chain.of(z)
     W, b = ch.layers[0]
     p1 = f.affine(W, b)

@@ -191,7 +191,7 @@ def main(
         from trainer.config import load_config
 
         t0 = time.perf_counter()  # the budget counts from here
-        from certifier.backends import tune_malloc
+        from certifier.run.backends import tune_malloc
 
         tune_malloc()
         cfg = load_config(case, config_file, preset, overrides)

@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from cases.system import Pair
-from certifier.bounds import lipschitz_bounds
-from certifier.refine import split_weights
+from certifier.bounds.lipschitz import lipschitz_bounds
+from certifier.cover.refine import split_weights
 from formats.certificate import system_spec, write_certificate
 from formats.manifest import Grid
 from trainer.train import Trainer

@@ -39,11 +39,11 @@ import torch
 
 import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
-from certifier.bounds import lipschitz_bounds
+from certifier.bounds.lipschitz import lipschitz_bounds
 from certifier.checks import CheckResult, c3_block, check_c2, finest_radii
-from certifier.cover import AxisGrid
+from certifier.cover.grids import AxisGrid
+from certifier.cover.refine import split_weights
 from certifier.problem import Problem, block_cells, initial_levels
-from certifier.refine import split_weights
 from formats.errors import Terminated, raise_if_stopped
 from formats.files import write_bytes_atomic
 from formats.network import Affine, Clamp, Network, Relu
@@ -614,9 +614,9 @@ class Trainer:
                     return
                 yield i, c3_block(p, a, b, cfg.chunk_size, collect=collect)
             return
-        from certifier.backends import local_pool
-        from certifier.engine import payload_of
         from certifier.load import load
+        from certifier.run.backends import local_pool
+        from certifier.run.engine import payload_of
         from trainer.export import export
 
         workers = max(1, min(cfg.workers or os.cpu_count() or 1, len(rest)))

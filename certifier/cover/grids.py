@@ -174,9 +174,9 @@ class TCover:
 
 
 class CoordinateCover:
-    """The root cells in relation coordinates (spec v1.6): the grid over Xi (``certifier.coordinates``),
+    """The root cells in relation coordinates (spec v1.6): the grid over Xi (``certifier.cover.coordinates``),
     keeping every cell whose parallelepiped's bounding box meets X x X_hat (a cell that misses it holds
-    no point of R); whether a cell may meet T is decided per cell by C3 (``certifier.refine``), on its
+    no point of R); whether a cell may meet T is decided per cell by C3 (``certifier.cover.refine``), on its
     bounding box and on its form. ``cells`` gives (multi-indices, target and source centres of the
     clipped bounding boxes), the interface of :class:`TCover`."""
 
@@ -220,7 +220,7 @@ def t_cover(target: System, source: System, grid, epsilon: float, refine: bool =
     adaptive (``--refine off`` checks the uniform grid over X x X_hat of spec v1.1, which does not use
     them), else the T-cover over X x X_hat."""
     if refine and getattr(grid, "coordinates", None) is not None:
-        from certifier.coordinates import Frame
+        from certifier.cover.coordinates import Frame
 
         return CoordinateCover(
             Frame.of(grid.coordinates, target.states, source.states, grid.state_step), grid.state_step

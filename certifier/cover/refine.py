@@ -5,7 +5,7 @@ interval [low_d + i_d w_d, low_d + (i_d + 1) w_d] with w_d = root_step_d / 2**k_
 dimension, so the leaves of a root always tile it exactly, whatever was split (docs/certificate-spec.md,
 "Adaptive cells"). Each leaf is checked on its own with the better of two sound bounds per margin
 (``certifier.margins``): Lipschitz radii per subsystem, or interval bounds (IBP) of the networks over the
-leaf's box, and for z and K a linear relaxation (``certifier.relaxation``) where those two fail.
+leaf's box, and for z and K a linear relaxation (``certifier.bounds.relaxation``) where those two fail.
 
 Outcome of a leaf: dropped (misses T), out (no point in R), exempt (the source has left Xh), passed,
 failed (violated at its centre, non-finite, or inconclusive at the minimum size) or split (inconclusive
@@ -27,11 +27,11 @@ import numpy as np
 
 from cases.system import closed_loop_step
 from certifier import margins as M
-from certifier import successors
-from certifier.coordinates import Frame
-from certifier.relaxation import interval_bounds, linear_lower, linear_lower_form, linear_range, supports
+from certifier.bounds import successors
+from certifier.bounds.relaxation import interval_bounds, linear_lower, linear_lower_form, linear_range, supports
+from certifier.bounds.rows import row_max, row_max_abs, row_min
+from certifier.cover.coordinates import Frame
 from certifier.results import WORST, StepResult, TreeStats
-from certifier.rows import row_max, row_max_abs, row_min
 from formats.network import widen
 
 INF = np.inf
@@ -83,12 +83,12 @@ class Refinement:
 
     @property
     def closed_loop(self) -> bool:
-        """Then bound the successors by the closed loop in affine arithmetic (``certifier.successors``)."""
+        """Then bound the successors by the closed loop in affine arithmetic (``certifier.bounds.successors``)."""
         return self.bounds == "closed-loop" and self.closed_loop_note is None
 
     def for_problem(self, p) -> Refinement:
         """This refinement with the closed loop's availability for problem ``p`` recorded."""
-        from certifier.successors import available
+        from certifier.bounds.successors import available
 
         note = available(p) if self.bounds == "closed-loop" else None
         return dataclasses.replace(self, closed_loop_note=note)

@@ -30,10 +30,10 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from certifier.checkpoint import code_fingerprint
 from certifier.checks import c3_block
 from certifier.problem import Problem, build_problem
 from certifier.results import StepResult
+from certifier.run.checkpoint import code_fingerprint
 
 RETRIES = 2  # fresh pools after a worker died, before giving up
 IN_FLIGHT = 4  # blocks queued per worker at a time (bounded memory for any number of blocks)

@@ -32,17 +32,26 @@ FORMAT = "nsr-checkpoint"
 VERSION = "1.0"
 
 
+CODE_ROOT = Path(__file__).resolve().parents[2]
+
+
+def code_files() -> list[Path]:
+    """The sources of the code that computes results: every ``*.py`` under formats/, cases/ and certifier/,
+    subpackages included, in a fixed order."""
+    return [
+        path for package in ("formats", "cases", "certifier") for path in sorted((CODE_ROOT / package).rglob("*.py"))
+    ]
+
+
 def code_fingerprint() -> str:
-    """sha256 of the code that computes results (formats, cases, certifier) and the versions under it."""
+    """sha256 of the code that computes results (``code_files``, each with its path) and the versions under it."""
     import numpy
 
     from formats import __version__
 
-    root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for package in ("formats", "cases", "certifier"):
-        for path in sorted((root / package).glob("*.py")):
-            h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    for path in code_files():
+        h.update(path.relative_to(CODE_ROOT).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(f"nsr {__version__} numpy {numpy.__version__} python {platform.python_version()}".encode())
     return h.hexdigest()
 

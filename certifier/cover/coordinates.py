@@ -11,7 +11,7 @@ eps in [-1, 1]^D, with P = M^-1 exactly (the manifest is refused otherwise). Thi
 * a leaf's bounding box in v (outward, by the affine layer P's rigorous interval bound), and that box
   intersected with X x X_hat: every point of R in the leaf lies in it, so every box-based bound of C3
   (Lipschitz, interval, linear) runs on it unchanged (an empty intersection holds no point of R);
-* the leaf as an affine form in v (``certifier.affine``), which the out test, the drop test and the closed
+* the leaf as an affine form in v (``certifier.bounds.affine``), which the out test, the drop test and the closed
   loop use: it keeps the parallelepiped's shape, which is where the gain is;
 * the audit points of a leaf in v and the bound on their noise's uncertainty (through M, the exact inverse).
 """
@@ -24,8 +24,8 @@ from fractions import Fraction
 import numpy as np
 
 from cases.system import Box
-from certifier import affine
-from certifier.affine import Form
+from certifier.bounds import affine
+from certifier.bounds.affine import Form
 from formats.errors import FormatError
 from formats.manifest import MAX_CELLS_PER_DIMENSION, MIN_STEP, Coordinates
 from formats.network import Affine, above, gamma, widen

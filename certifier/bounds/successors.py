@@ -5,9 +5,9 @@ centre whose radius adds L_x r_x and L_u kappa: the interface's whole range over
 if u could take any value in it at any x. An interface that cancels a mismatch (u moves *with* x) is
 then charged twice for the same motion. Here the leaf is an affine form over its own coordinates
 (one noise symbol per dimension of x, x_hat, u_hat), K is replaced by its linear relaxation over the
-leaf (``certifier.relaxation.linear_bounds_form``: lower and upper linear functions, their gap and the
+leaf (``certifier.bounds.relaxation.linear_bounds_form``: lower and upper linear functions, their gap and the
 deployed float32 error e_K as a remainder, then K's trailing clamps), and the case's own ``step`` and
-``output`` are evaluated on those forms (``certifier.affine``). The result encloses every exact
+``output`` are evaluated on those forms (``certifier.bounds.affine``). The result encloses every exact
 successor (f(x, u), f_hat(x_hat, u_hat)) of the leaf for every u the deployed K can return there, so:
 
 * (b): the form's range inside X with margin delta;
@@ -34,11 +34,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from cases.system import closed_loop_step
-from certifier import affine
 from certifier import margins as M
-from certifier.affine import Form
-from certifier.relaxation import _split_tail, linear_bounds_form, linear_lower_form, supports
-from certifier.rows import row_max, row_min
+from certifier.bounds import affine
+from certifier.bounds.affine import Form
+from certifier.bounds.relaxation import _split_tail, linear_bounds_form, linear_lower_form, supports
+from certifier.bounds.rows import row_max, row_min
 from formats.network import blocked, up, widen
 
 
@@ -59,7 +59,7 @@ def available(p) -> str | None:
 
 
 def _frame(p):
-    """The problem's relation coordinates (``certifier.coordinates.Frame``), None when leaves are boxes of
+    """The problem's relation coordinates (``certifier.cover.coordinates.Frame``), None when leaves are boxes of
     (x, x_hat): then a leaf's rows (centres, half-widths) are in (x, x_hat, u_hat), else in (xi, u_hat)."""
     return None if p.refine is None else p.refine.frame
 

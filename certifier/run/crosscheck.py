@@ -4,7 +4,7 @@ nsr checks its own float64 reading of ``model.onnx``; the claim is about the gra
 The strict reader makes the two the same function; this cross-check is the second line. It evaluates
 both on random points of the boxes and on a deterministic sample of what C2 and C3 evaluate (cell
 centres with input centres, their successors, witnesses with initial-cell centres) and compares each
-output coordinate with its own a priori bound (``certifier.rounding``: any float32 evaluation against
+output coordinate with its own a priori bound (``certifier.bounds.rounding``: any float32 evaluation against
 nsr's float64 one). A difference above it means the file means something nsr does not understand:
 bad input. onnxruntime runs twice: with its default graph optimisations (fused nodes) and with none
 (the nodes as written). No relative tolerance: a large output elsewhere cannot hide a difference, and scaling z

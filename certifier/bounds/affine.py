@@ -30,7 +30,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from certifier.rows import abs_sum, row_dot
+from certifier.bounds.rows import abs_sum, row_dot
 from formats.network import above, below, up
 
 U = 2.0**-53  # float64 unit roundoff

@@ -53,7 +53,7 @@ def row_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def abs_sum(a: np.ndarray) -> np.ndarray:
     """The sum of |a| over the last axis, in float64, in an order that depends on the number of columns
-    only (callers that need a bound of the exact sum allow for any order: ``certifier.affine``)."""
+    only (callers that need a bound of the exact sum allow for any order: ``certifier.bounds.affine``)."""
     a = np.abs(np.asarray(a, dtype=np.float64))
     k = a.shape[-1]
     if k == 0 or k > SHORT:

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from certifier.rows import row_dot, row_sum
+from certifier.bounds.rows import row_dot, row_sum
 from formats.network import U64, Affine, Clamp, Network, Relu, above, below, blocked, gamma, up
 
 
@@ -182,7 +182,7 @@ def linear_bounds_form(net: Network, lo: np.ndarray, hi: np.ndarray, output: int
 
 def linear_lower_form(net: Network, form, sign: float = 1.0) -> np.ndarray:
     """A rigorous lower bound of ``sign * net(w)[:, 0]`` over every w of the affine form ``form`` (rows
-    (N, D), ``certifier.affine.Form``): the first layer's pre-activations are bounded from the form itself
+    (N, D), ``certifier.bounds.affine.Form``): the first layer's pre-activations are bounded from the form itself
     (its correlations kept), the rest by IBP, then the relaxation is minimised over the form (sign -1: an
     upper bound of the output, negated)."""
     if not supports(net) or not isinstance(net.layers[0], Affine):
@@ -194,7 +194,7 @@ def linear_lower_form(net: Network, form, sign: float = 1.0) -> np.ndarray:
         return np.zeros(0)
 
     def one(c, g, e):
-        from certifier.affine import Form
+        from certifier.bounds.affine import Form
 
         f = Form(c, g, e)
         hull = (f.lower(), f.upper())

@@ -1,5 +1,5 @@
 """Running the checks in fail-fast order: the input checks (C0, C1), the deployment analysis, the
-estimate, then the grid checks (C2, C3 streamed in blocks over ``certifier.backends``).
+estimate, then the grid checks (C2, C3 streamed in blocks over ``certifier.run.backends``).
 
 The verdict, every count and every margin are identical for any chunk size, worker count, and for a run
 resumed from a checkpoint: blocks are fixed slices of the cover's enumeration, each row's arithmetic
@@ -20,15 +20,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from certifier.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
-from certifier.bounds import Bounds
-from certifier.checkpoint import Checkpoint
+from certifier.bounds.lipschitz import Bounds
 from certifier.checks import CheckResult, c3_block, c3_result, check_c0, check_c1, check_c2
-from certifier.cover import t_cover
-from certifier.crosscheck import crosscheck
+from certifier.cover.grids import t_cover
 from certifier.load import Loaded, with_spec
 from certifier.problem import Problem, block_cells, plan
 from certifier.results import StepResult, total
+from certifier.run.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
+from certifier.run.checkpoint import Checkpoint
+from certifier.run.crosscheck import crosscheck
 from formats.errors import Terminated
 
 DEFAULT_MAX_PAIRS = 300_000_000
