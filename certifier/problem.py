@@ -72,10 +72,12 @@ class Problem:
         min_state_step: float | None = None,
         min_input_step: float | None = None,
         min_initial_step: float | None = None,
+        coordinates=None,
     ) -> Problem:
         """The covers of the spec for these systems and steps (used by the certifier and the trainer),
         and the networks' rounding bounds on the boxes the checks use (FormatError when out of range).
-        With a minimum step, C3 refines the root cells adaptively (weights 1 until measured)."""
+        With a minimum step, C3 refines the root cells adaptively (weights 1 until measured), in the
+        relation coordinates ``coordinates`` (a manifest ``Coordinates``) when given."""
         from formats.manifest import Grid
 
         grid = Grid(
@@ -87,6 +89,7 @@ class Problem:
             min_state_step,
             min_input_step,
             min_initial_step=min_initial_step,
+            coordinates=coordinates,
         )
         grids = Grids.over(target.states, source.states, source.inputs, source.initial, target.initial, grid)
         adaptive = min_state_step is not None or min_input_step is not None or min_initial_step is not None

@@ -41,7 +41,8 @@ def setup(request):
     gap matter), the certifier's problem with the same networks in float64, and leaf boxes of every
     size down to a tenth of a root cell around cells of the cover."""
     adaptive = {"min_state_step": 0.0025, "min_input_step": 0.0025} if request.param == "demo" else {}
-    cfg = load_config(request.param, None, "default", adaptive)
+    # leaves as boxes of (x, x_hat), the bounds compared here (relation coordinates: tests/test_trainer_coordinates.py)
+    cfg = load_config(request.param, None, "default", adaptive | {"coordinates": "none"})
     tr = T.Trainer(cfg, cases.load(cfg.case, cfg.constants))
     torch.manual_seed(0)
     with torch.no_grad():

@@ -90,8 +90,8 @@ def test_counterexamples_are_boxes_with_their_sizes(adaptive):
     leaf's own with adaptive cells (at most the root cell's, widened by a few ulps, at least the finest leaf's), and
     each box lies in the cell grid it came from."""
     quick = {"state_step": 0.05, "input_step": 0.05, "initial_step": 0.05, "chunk_size": 2000, "init": "random"}
-    if adaptive:
-        quick |= {"min_state_step": 0.0125, "min_input_step": 0.0125}
+    if adaptive:  # leaves as boxes of (x, x_hat) (in relation coordinates: tests/test_trainer_coordinates.py)
+        quick |= {"min_state_step": 0.0125, "min_input_step": 0.0125, "coordinates": "none"}
     cfg = load_config("demo", None, "default", quick)
     tr = T.Trainer(cfg, cases.load(cfg.case, cfg.constants))
     tr.round_blocks = tr.round_blocks[:2]

@@ -104,6 +104,15 @@ def _default(key: str, text: str) -> str:
     help=_default("init", "Start from the linearised pair's Girard-Pappas interface (linear) or random weights."),
 )
 @click.option(
+    "--coordinates",
+    type=click.Choice(["auto", "none", "error"]),
+    default=None,
+    help=_default(
+        "coordinates",
+        "Adaptive cells as boxes of (x, x_hat) (none) or of the error coordinates (x_hat, x - Pi x_hat) (error; needs --min-state-step); auto: error where the finest leaves keep C0's output slack.",
+    ),
+)
+@click.option(
     "--max-minutes",
     type=float,
     default=None,
@@ -152,6 +161,7 @@ def main(
     source_box,
     target_box,
     init,
+    coordinates,
     max_minutes,
     max_rounds,
     workers,
@@ -179,6 +189,7 @@ def main(
         source_box=source_box,
         target_box=target_box,
         init=init,
+        coordinates=coordinates,
         max_minutes=max_minutes,
         max_rounds=max_rounds,
         workers=workers,

@@ -39,6 +39,12 @@ class TrainConfig:
     min_input_step: float | None = None
     # Adaptive initial cells: C2 may halve an initial cell that fails only for its width down to this.
     min_initial_step: float | None = None
+    # The cells C3 splits: "none", boxes of (x, x_hat); "error", boxes of the error coordinates
+    # xi = (x_hat, x - Pi x_hat) (spec v1.6 relation coordinates; Pi from the linearised pair's matching
+    # equations, trainer/guess.py), which a relation thin along the output error fills with far fewer
+    # leaves; needs adaptive cells (min_state_step). "auto": error with adaptive cells where the finest
+    # leaves keep C0's output slack in them, else none.
+    coordinates: str = "auto"
     # The source box to certify, [[low, high], ...] per source state (None: the case's own Xh). The
     # source's initial set is cut to it; the claim (the manifest's boxes) names the box certified.
     source_box: list[list[float]] | None = None
@@ -211,6 +217,12 @@ def load_config(case: str | None, config_file: str | None, preset: str, override
             raise FormatError(origin, key, f"must be > 0, got {getattr(cfg, key)}")
     if cfg.init not in ("auto", "linear", "random"):
         raise FormatError(origin, "init", f"must be auto, linear or random, got {cfg.init!r}")
+    if cfg.coordinates not in ("auto", "none", "error"):
+        raise FormatError(origin, "coordinates", f"must be auto, none or error, got {cfg.coordinates!r}")
+    if cfg.coordinates == "error" and cfg.min_state_step is None:
+        raise SettingError(
+            f"coordinates = {cfg.coordinates}: cells in relation coordinates are adaptive cells; set min_state_step"
+        )
     return cfg
 
 
@@ -225,6 +237,7 @@ def describe(cfg: TrainConfig) -> list[str]:
         "min_state_step",
         "min_input_step",
         "min_initial_step",
+        "coordinates",
         "source_box",
         "target_box",
         "eta",

@@ -46,6 +46,7 @@ def export(
             min_input_step=cfg.min_input_step,
             split_weights=weights,
             min_initial_step=cfg.min_initial_step,
+            coordinates=tr.coordinates,
         ),
         training={
             "eta": cfg.eta,

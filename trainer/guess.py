@@ -132,6 +132,43 @@ def _feedback(A: np.ndarray, B: np.ndarray, lam: float) -> np.ndarray:
     return -Kf
 
 
+ERROR_MAP_BITS = 12  # Pi's entries rounded to multiples of 2^-12 (exact in every product with the boxes)
+
+
+def error_map(target: System, source: System) -> np.ndarray:
+    """Pi of the matching equations for the pair linearised at its box centres (``C Pi = Ch``, ...; the
+    least-squares solution when they cannot hold), rounded to multiples of 2^-ERROR_MAP_BITS: the map
+    behind the error coordinates w = x - Pi xh, which the relation is thin along."""
+    xc, uc = (target.states.low + target.states.high) / 2, (target.inputs.low + target.inputs.high) / 2
+    xhc, uhc = (source.states.low + source.states.high) / 2, (source.inputs.low + source.inputs.high) / 2
+    A, B, _ = _jacobian(target.step, xc, uc)
+    Ah, Bh, _ = _jacobian(source.step, xhc, uhc)
+    Pi = _solve_matching(A, B, _output_matrix(target, xc), Ah, Bh, _output_matrix(source, xhc))[0]
+    scale = 2.0**ERROR_MAP_BITS
+    Pi = np.round(Pi * scale) / scale
+    if not np.all(np.isfinite(Pi)) or np.any(np.abs(Pi) > 2.0**20):
+        raise ValueError("the linearised pair's matching map Pi is not finite or not bounded")
+    return Pi
+
+
+def error_coordinates(pi: np.ndarray) -> tuple[tuple[tuple[float, ...], ...], tuple[tuple[float, ...], ...]]:
+    """(M, P) of the relation coordinates xi = (xh, x - Pi xh) over v = (x, xh) (manifest
+    ``grid.coordinates``): M = [[0, I], [I, -Pi]], P = [[Pi, I], [I, 0]]. M P = I exactly for every Pi
+    (its off-diagonal block is Pi - Pi), so no rounding can make P another matrix's inverse; the
+    certifier checks it again in rational arithmetic."""
+    n, nh = pi.shape
+    D = n + nh
+    M, P = np.zeros((D, D)), np.zeros((D, D))
+    M[:nh, n:] = np.eye(nh)
+    M[nh:, :n] = np.eye(n)
+    M[nh:, n:] = -pi
+    P[:n, :nh] = pi
+    P[:n, nh:] = np.eye(n)
+    P[n:, :nh] = np.eye(nh)
+    rows = lambda a: tuple(tuple(float(v) + 0.0 for v in r) for r in a)  # noqa: E731 (+ 0.0: no -0.0 in the file)
+    return rows(M), rows(P)
+
+
 def linear_guess(target: System, source: System, eps: float, lam: float = 0.5, rho: float = 0.5) -> LinearGuess:
     """The guess for a pair on the given boxes (see the module doc)."""
     xc, uc = (target.states.low + target.states.high) / 2, (target.inputs.low + target.inputs.high) / 2

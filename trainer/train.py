@@ -41,15 +41,16 @@ import certifier.margins as M
 from cases.system import Box, Pair, System, closed_loop_step
 from certifier.bounds.lipschitz import lipschitz_bounds
 from certifier.checks import CheckResult, c3_block, check_c2, finest_radii
-from certifier.cover.grids import AxisGrid
+from certifier.cover.grids import AxisGrid, CoordinateCover, TCover
 from certifier.cover.refine import split_weights
 from certifier.problem import Problem, block_cells, initial_levels
 from formats.errors import Terminated, raise_if_stopped
 from formats.files import write_bytes_atomic
+from formats.manifest import Coordinates
 from formats.network import Affine, Clamp, Network, Relu
 from trainer.bounds import leaf_bounds
 from trainer.config import SettingError, TrainConfig
-from trainer.guess import LinearGuess, linear_guess
+from trainer.guess import LinearGuess, error_coordinates, error_map, linear_guess
 from trainer.nets import Net, PolytopeZ
 
 MAX_TRAIN_CELLS = 1_000_000  # cells held for training; larger covers are sampled block by block
@@ -136,40 +137,38 @@ class Trainer:
         self.restarts = 0
         self.guess: LinearGuess | None = None
         self.init_networks()
-        # The certifier's own covers; each round checks them with the current networks swapped in.
-        z0, k0 = self.exported()
-        self.problem = Problem.over(
-            t,
-            s,
-            z0,
-            k0,
-            lipschitz_bounds(z0).used,
-            lipschitz_bounds(k0).used,
-            cfg.epsilon,
-            cfg.delta,
-            cfg.state_step,
-            cfg.input_step,
-            cfg.initial_step,
-            cfg.witness_step or cfg.initial_step,
-            min_state_step=cfg.min_state_step,
-            min_input_step=cfg.min_input_step,
-            min_initial_step=cfg.min_initial_step,
+        # The certifier's own covers; each round checks them with the current networks swapped in. The
+        # relation coordinates (cfg.coordinates) are fixed for the run, as the certificate names them.
+        self.coordinates = self._coordinates()
+        self.problem = self._problem(self.coordinates)
+        if cfg.coordinates == "auto":
+            if self.coordinates is not None and not self._finest_slack(self.problem) < cfg.epsilon:
+                self.coordinates = None  # the finest leaves' bounding boxes leave no output slack
+                self.problem = self._problem(None)
+            cfg.coordinates = "none" if self.coordinates is None else "error"
+            cfg.sources["coordinates"] = "trainer"
+        self.tcover = self.problem.tcover  # C3's cover: the rounds' blocks
+        # The training cells: the T-cover over X x X_hat (in relation coordinates C3's root cells tile the
+        # hull of Xi, most of them far from T: the T-cover's cells are the ones that may meet it).
+        self.train_cover = (
+            TCover(t, s, cfg.state_step, cfg.epsilon) if isinstance(self.tcover, CoordinateCover) else self.tcover
         )
-        self.tcover = self.problem.tcover
         self.k_rounding = self.problem.k_error
         self.box_bound = self._box_bound()
-        blocks = self.tcover.blocks(65536)
+        blocks = self.train_cover.blocks(65536)
         order = (
-            self.rng.permutation(len(blocks)) if self.tcover.candidates > MAX_TRAIN_CELLS else np.arange(len(blocks))
+            self.rng.permutation(len(blocks))
+            if self.train_cover.candidates > MAX_TRAIN_CELLS
+            else np.arange(len(blocks))
         )
         parts, held = [], 0
         for bi in order:
-            part = self.tcover.cells(*blocks[bi])
+            part = self.train_cover.cells(*blocks[bi])
             parts.append(part)
             held += len(part[1])
             if held >= MAX_TRAIN_CELLS:
                 break
-        self.cover_sampled = held < self.tcover.candidates and len(parts) < len(blocks)
+        self.cover_sampled = held < self.train_cover.candidates and len(parts) < len(blocks)
         self.cx = np.concatenate([p[1] for p in parts])
         self.cxh = np.concatenate([p[2] for p in parts])
         if len(self.cx) == 0:
@@ -188,12 +187,54 @@ class Trainer:
         self.round_complete = len(self.round_blocks) == len(all_blocks)
         self.w = self.problem.witnesses
         self._initial_cells()
-        self.r, self.rho_j = self.tcover.r, self.ugrid.radius
+        self.r, self.rho_j = self.train_cover.r, self.ugrid.radius
         # Counterexamples: failing leaves as boxes, (centre, half-widths) per (x, x_hat, u_hat) coordinate.
         self.ce = np.zeros((0, 2 * (t.n + s.n + s.m)))
         self.iteration = 0
         self.history: list[RoundResult] = []
         self.best: tuple | None = None  # (score, z state, k state, round)
+
+    def _coordinates(self) -> Coordinates | None:
+        """The manifest's ``grid.coordinates`` that ``cfg.coordinates`` asks for (None: cells in (x, x_hat));
+        "auto" asks for the error coordinates wherever cells are adaptive and Pi can be computed."""
+        mode = self.cfg.coordinates
+        if mode == "none" or (mode == "auto" and self.cfg.min_state_step is None):
+            return None
+        try:
+            pi = error_map(self.t, self.s)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            if mode == "auto":
+                return None
+            raise SettingError(f"coordinates = error: {exc}") from None
+        return Coordinates(*error_coordinates(pi))
+
+    def _problem(self, coordinates: Coordinates | None) -> Problem:
+        """The certifier's problem for the settings, with the current networks."""
+        cfg = self.cfg
+        z0, k0 = self.exported()
+        return Problem.over(
+            self.t,
+            self.s,
+            z0,
+            k0,
+            lipschitz_bounds(z0).used,
+            lipschitz_bounds(k0).used,
+            cfg.epsilon,
+            cfg.delta,
+            cfg.state_step,
+            cfg.input_step,
+            cfg.initial_step,
+            cfg.witness_step or cfg.initial_step,
+            min_state_step=cfg.min_state_step,
+            min_input_step=cfg.min_input_step,
+            min_initial_step=cfg.min_initial_step,
+            coordinates=coordinates,
+        )
+
+    def _finest_slack(self, p: Problem) -> float:
+        """C0's output slack of the finest leaves of an adaptive problem (as ``check_c0`` computes it)."""
+        rx, rxh, rho = finest_radii(p.refine, self.t.n, self.s.n)
+        return M.output_slack(self.t.lipschitz, self.s.lipschitz, rx, rho, rxh)
 
     def _initial_cells(self) -> None:
         """C2's initial cells as training data: their centres, radius, and for each the witness whose
@@ -425,7 +466,7 @@ class Trainer:
         x, xh, uh = self.cx[i], self.cxh[i], self.uc[j]
         # Half of the grid rows are cell centres, half random points inside the same cells.
         half = (B - nce) // 2
-        g = self.tcover.grid.steps
+        g = self.train_cover.grid.steps
         x, xh = x.copy(), xh.copy()
         x[:half] += self.rng.uniform(-0.5, 0.5, (half, self.t.n)) * g[: self.t.n]
         xh[:half] += self.rng.uniform(-0.5, 0.5, (half, self.s.n)) * g[self.t.n :]
@@ -575,11 +616,9 @@ class Trainer:
         """C0's output slack, as check_c0 computes it: of the root cells on a uniform grid, of the finest
         leaves the refinement allows with adaptive cells (a root cell too wide is split, not a failure)."""
         t, s = self.t, self.s
-        rx = rxh = self.r
-        rho = self.rho_j
         if p.refine is not None:
-            rx, rxh, rho = finest_radii(p.refine, t.n, s.n)
-        return M.output_slack(t.lipschitz, s.lipschitz, rx, rho, rxh)
+            return self._finest_slack(p)
+        return M.output_slack(t.lipschitz, s.lipschitz, self.r, self.rho_j, self.r)
 
     def _round_tasks(self, order: np.ndarray) -> list[tuple[int, int]]:
         """The round's blocks in ``order``; with adaptive cells the first is split into a probe (one root
@@ -797,8 +836,11 @@ def train(
     tr = Trainer(cfg, pair)
     tr.interrupted = False
     tr.failed = None
+    if tr.coordinates is not None:
+        pi = np.array(tr.coordinates.inverse)[: tr.t.n, : tr.s.n]
+        say(f"C3's root cells: {tr.tcover.candidates:,} boxes of xi = (x_hat, x - Pi x_hat), Pi = {pi.tolist()}")
     say(
-        f"T-cover: {tr.tcover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
+        f"T-cover: {tr.train_cover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
         + (" (a sample of the cover)" if tr.cover_sampled else "")
         + f"; {len(tr.uc):,} input cells"
     )
