@@ -101,14 +101,9 @@ CASE_DEFAULTS: dict[str, dict] = {
         "initial_step": 0.05,
         "max_minutes": 5.0,
     },
-    # The whole Xh = [-0.5, 0.5]^2 is out of reach on 2 cores (README "Figures"); the certified box.
-    # The target box keeps the relation's room around it (eps in the angle, 0.75 in the rate, plus the
-    # successors), as examples/build_pendulum.py does.
-    "pendulum": {
-        "source_box": [[-0.25, 0.25], [-0.25, 0.25]],
-        "target_box": [[-0.35, 0.35], [-1.2, 1.2]],
-        "max_minutes": 20.0,
-    },
+    # pendulum: none. Its whole Xh = [-0.5, 0.5]^2 certifies in relation coordinates (coordinates = auto) in
+    # under a minute on 2 cores; in (x, x_hat) it took half an hour (README "Figures"), and this table
+    # held the box [-0.25, 0.25]^2 and a 20-minute budget.
 }
 
 _NUMBERS = {f.name for f in dataclasses.fields(TrainConfig) if f.type in ("float", "int", "float | None", "int | None")}
