@@ -34,6 +34,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import certifier.bounds.relaxation as relaxation  # noqa: E402
 import certifier.bounds.successors as successors  # noqa: E402
 import certifier.checks as checks  # noqa: E402
 import certifier.cover.refine as refine  # noqa: E402
@@ -82,7 +83,10 @@ TARGETS = [
     (refine, "out_test", "out test"),
     (refine, "interval_bounds", "interval"),
     (refine, "linear_lower", "linear"),
-    (refine, "linear_range", "linear"),
+    (relaxation.BoxBounds, "inputs", "interval"),  # IBP's layer inputs, shared by the interval and linear levels
+    (relaxation.BoxBounds, "interval", "interval"),
+    (relaxation.BoxBounds, "linear_lower", "linear"),
+    (relaxation.BoxBounds, "linear_range", "linear"),
     (successors, "margins", "closed loop"),
     (successors, "source_exempt", "closed loop"),
     (checks, "refine_block", "C3"),

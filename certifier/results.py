@@ -125,6 +125,12 @@ class Wins:
     def __add__(self, other: Wins) -> Wins:
         return Wins(*(getattr(self, b) + getattr(other, b) for b in BOUNDS))
 
+    def add(self, bound: str, count: int) -> None:
+        """``count`` more wins for the level named ``bound`` (one of ``BOUNDS``)."""
+        if bound not in BOUNDS:
+            raise KeyError(bound)
+        setattr(self, bound, getattr(self, bound) + count)
+
     def to_json(self) -> dict:
         return {b: getattr(self, b) for b in BOUNDS}
 

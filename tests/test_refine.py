@@ -144,11 +144,16 @@ def test_a_certificate_false_between_two_leaves_fails(tmp_path, monkeypatch):
     worst = res.worst["c_output"]["inconclusive"][0]
     assert abs(worst["x"][0]) <= worst["half_widths"][0] + 1e-12  # a leaf touching p = 0
 
+    import certifier.bounds.relaxation as X
     import certifier.cover.refine as R
     import certifier.margins as M
 
+    def centre(self, rows):
+        return (self.net.forward((self.lo[rows] + self.hi[rows]) / 2),) * 2
+
     monkeypatch.setattr(R, "interval_bounds", lambda net, lo, hi: (net.forward((lo + hi) / 2),) * 2)
-    monkeypatch.setattr(R, "linear_range", lambda net, lo, hi: (net.forward((lo + hi) / 2),) * 2)
+    monkeypatch.setattr(X.BoxBounds, "interval", centre)  # every level's intervals and K's linear range
+    monkeypatch.setattr(X.BoxBounds, "linear_range", centre)
     monkeypatch.setattr(M, "leaf_kappa_lipschitz", lambda p, rx, rxh, ru: np.full(len(rx), np.inf))
     out, _ = c3(paths)
     assert out.passed, "a centre-only range should (wrongly) pass: the test would not catch the bug"

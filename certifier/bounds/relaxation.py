@@ -72,6 +72,83 @@ def linear_range(net: Network, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarr
     return blocked(both, lo, hi)
 
 
+class BoxBounds:
+    """A network's bounds over a batch of boxes ``[lo, hi]`` (rows), each pass computed once per row and
+    reused by every bound that needs it: IBP's interval of every layer's input, where the interval bound
+    ends and the linear relaxation starts. ``interval``, ``linear_lower`` and ``linear_range`` on rows
+    ``rows`` equal ``interval_bounds``, ``linear_lower`` and ``linear_range`` on those boxes bit for bit:
+    every pass runs in fixed blocks (``blocked``), so a row's result does not depend on which rows came
+    with it, and the passes are the same functions on the same values."""
+
+    def __init__(self, net: Network, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.net, self.lo, self.hi = net, lo, hi
+        self.body, self.tail = _split_tail(net)
+        # (low, high) of the input of each body layer after the first, all rows (the first's is the box)
+        self._ins: list[np.ndarray] | None = None
+        self._have = np.zeros(len(lo), dtype=bool)
+
+    def inputs(self, rows: np.ndarray) -> list[np.ndarray]:
+        """The body layers' input intervals on ``rows``, flat: low_0, high_0, low_1, high_1, ..."""
+        box = [self.lo[rows], self.hi[rows]]
+        if len(self.body) < 2:  # one layer (an affine K) or none: its input is the box, nothing to store
+            return box if self.body else []
+        need = rows[~self._have[rows]]
+        if len(need) or self._ins is None:  # (on no rows: the arrays' shapes)
+
+            def deeper(a, b):
+                return tuple(v for ab in _inputs(self.net, a, b)[1:] for v in ab)
+
+            flat = blocked(deeper, self.lo[need], self.hi[need])
+            if self._ins is None:
+                self._ins = [np.empty((len(self.lo), *f.shape[1:])) for f in flat]
+            for store, f in zip(self._ins, flat):
+                store[need] = f
+            self._have[need] = True
+        return box + [store[rows] for store in self._ins]
+
+    def interval(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """IBP's output interval on ``rows``: the last body layer on its input interval, then the clamps."""
+        if not self.body:
+            return interval_bounds(self.net, self.lo[rows], self.hi[rows])
+        last = self.inputs(rows)[-2:]
+
+        def finish(a, b):
+            for layer in (self.body[-1], *self.tail):
+                a, b = layer.interval(a, b)
+            return a, b
+
+        return blocked(finish, *last)
+
+    def linear_lower(self, rows: np.ndarray, sign: float = 1.0, output: int = 0) -> np.ndarray:
+        """``linear_lower`` on ``rows`` from the stored input intervals."""
+        if not supports(self.net):
+            raise ValueError("the linear relaxation needs an affine/ReLU chain")
+
+        def one(a, b, *flat):
+            return (_linear_lower(self.net, _pairs(flat), a, b, sign, output),)
+
+        (out,) = blocked(one, self.lo[rows], self.hi[rows], *self.inputs(rows))
+        return out
+
+    def linear_range(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``linear_range`` on ``rows`` from the stored input intervals."""
+        if not supports(self.net):
+            raise ValueError("the linear relaxation needs an affine/ReLU chain")
+        net = self.net
+
+        def both(a, b, *flat):
+            ins = _pairs(flat)
+            lows = [_linear_lower(net, ins, a, b, 1.0, j) for j in range(net.out_dim)]
+            highs = [-_linear_lower(net, ins, a, b, -1.0, j) for j in range(net.out_dim)]
+            return np.stack(lows, axis=1), np.stack(highs, axis=1)
+
+        return blocked(both, self.lo[rows], self.hi[rows], *self.inputs(rows))
+
+
+def _pairs(flat) -> list:
+    return [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
+
+
 def _inputs(net: Network, lo: np.ndarray, hi: np.ndarray) -> list:
     """The interval of every layer's input before the trailing clamps (IBP: exact values enclosed)."""
     layers, _ = _split_tail(net)

@@ -28,8 +28,9 @@ import numpy as np
 from cases.system import closed_loop_step
 from certifier import margins as M
 from certifier.bounds import successors
-from certifier.bounds.relaxation import interval_bounds, linear_lower, linear_lower_form, linear_range, supports
-from certifier.bounds.rows import row_max, row_max_abs, row_min
+from certifier.bounds.relaxation import interval_bounds, linear_lower, linear_lower_form, supports
+from certifier.bounds.rows import row_max, row_max_abs
+from certifier.cover import levels
 from certifier.cover.coordinates import Frame
 from certifier.results import WORST, StepResult, TreeStats
 from formats.network import widen
@@ -346,7 +347,6 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     n, nh = ref.n, ref.nh
     ns = n + nh
     t, s = p.target, p.source
-    dl = M.delta(p)
     # The leaves in their own coordinates (cx, hx: with relation coordinates xi, then u_hat) and as boxes
     # of (x, x_hat, u_hat) (c, hw: the leaves, or the parallelepipeds' bounding boxes within X x X_hat,
     # which hold every point of R in them); every box-based bound below runs on c, hw.
@@ -417,82 +417,20 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
     c, hw, x, xh, uh, k, y, yh, cx, hx = c[L], hw[L], x[L], xh[L], uh[L], k[L], y[L], yh[L], cx[L], hx[L]
     rx, rxh, ru, y_round, yh_round = rx[L], rxh[L], ru[L], y_round[L], yh_round[L]
     lvl, li, depth, zc, cerr, distrust = lvl[L], li[L], depth[L], zc[L], cerr[L], distrust[L]
-    ev = _Pair(p, x, k, y, yh, y_round, yh_round)
-    # kappa from K's Lipschitz bound first; K's interval range only where a margin then fails.
-    kappa = M.leaf_kappa_lipschitz(p, rx, rxh, ru)
-    mb, mc, md, zy, room, err = ev.margins(rx, rxh, ru, kappa)
+    lip = levels.Lipschitz(p, x, k, y, yh, y_round, yh_round)
     # A centre pair in R whose source successor stays in Xh and whose radius-free check fails is a
     # genuine counterexample: it fails whatever the bounds, so no tighter bound is tried for it.
     genuine = (zc >= 0) & (cerr <= p.eps) & np.all((yh >= S_low) & (yh <= S_high), axis=1)
     viol = {
-        "b_domain": genuine & (room < 0),
-        "c_output": genuine & (err > p.eps),
-        "d_relation": genuine & (zy < 0),
+        "b_domain": genuine & (lip.room < 0),
+        "c_output": genuine & (lip.err > p.eps),
+        "d_relation": genuine & (lip.zy < 0),
     }
     any_viol = viol["b_domain"] | viol["c_output"] | viol["d_relation"]
-    retry = np.nonzero(~((mb >= 0) & (mc >= 0) & (md > 0)) & ~any_viol)[0]
-    kwin = np.zeros(len(kappa), np.int8)  # which bound gave kappa: 0 Lipschitz, 1 interval, 2 linear
-
-    def tighten(rows: np.ndarray, k_range, code: int) -> None:
-        """kappa on ``rows`` from K's range over their boxes, where tighter; their margins redone."""
-        lo_k, hi_k = k_range(p.k, *widen(c[rows], hw[rows]))
-        kap = np.fmin(kappa[rows], M.leaf_kappa_interval(p, k[rows], lo_k, hi_k))
-        better = kap < kappa[rows]
-        kwin[rows[better]] = code
-        kappa[rows] = kap
-        sub = rows[better]
-        if len(sub):
-            mb[sub], mc[sub], md[sub], _, _, _ = ev.margins(rx, rxh, ru, kappa, sub)
-
-    if len(retry):
-        tighten(retry, interval_bounds, 1)
-        # Still failing: K's range by the linear relaxation (two backward passes per output).
-        again = retry[~((mb[retry] >= 0) & (mc[retry] >= 0) & (md[retry] > 0)) & ev.finite_d[retry]]
-        if len(again) and ref.linear and supports(p.k):
-            tighten(again, linear_range, 2)
-    kw = tree.wins.kappa
-    kw.lipschitz += int((kwin == 0).sum())
-    kw.interval += int((kwin == 1).sum())
-    kw.linear += int((kwin == 2).sum())
-    # (d): the lower bound of z over the successor box by intervals, then by the linear relaxation.
-    dw = tree.wins.d
-    hope = np.nonzero(~(md > 0) & ~any_viol & ev.finite_d)[0]
-    dw.lipschitz += int((md > 0).sum())
-    if len(hope):
-        rho, rhoh = M.leaf_successor_radii(p, rx[hope], rxh[hope], ru[hope], kappa[hope])
-        blo, bhi = M.successor_box(
-            np.concatenate([y[hope], yh[hope]], axis=1), rho, rhoh, y_round[hope], yh_round[hope], y.shape[1]
-        )
-        zlo, _ = interval_bounds(p.z, blo, bhi)
-        md_i = np.fmax(md[hope], zlo[:, 0] - dl - M.arithmetic(zlo[:, 0], dl))
-        ok = md_i > 0
-        dw.interval += int(ok.sum())
-        md[hope] = md_i
-        rest = np.nonzero(~ok)[0]
-        if len(rest) and ref.linear and supports(p.z):
-            lin = linear_lower(p.z, blo[rest], bhi[rest], 1.0)
-            md_l = np.fmax(md_i[rest], lin - dl - M.arithmetic(lin, dl))
-            dw.linear += int((md_l > 0).sum())
-            md[hope[rest]] = md_l
-    md = np.where(ev.finite_d, md, np.nan)
-    tree.wins.b.lipschitz += int((mb >= 0).sum())
-    tree.wins.c.lipschitz += int((mc >= 0).sum())
-    if ref.closed_loop:  # still failing: the successors bounded through the closed loop
-        fails = ~((mb >= 0) & (mc >= 0) & (md > 0))
-        # Only rows whose radius-free margins pass at the centre: the closed loop bounds sets that hold
-        # the centre's successor, so it cannot pass the others (skipping them only saves work).
-        hopeful = (ev.room >= dl) & (ev.err <= p.eps - dl) & (ev.zy > dl)
-        cl = np.nonzero(fails & ~any_viol & ev.finite_c & ev.finite_d & hopeful)[0]
-        if len(cl):
-            cb, cc, cd, audit = successors.margins(p, cx[cl], hx[cl])
-            tree.note_audit(audit)
-            distrust[cl[audit.miss]] = True
-            for w, m, new, ok in ((tree.wins.b, mb, cb, 0), (tree.wins.c, mc, cc, 0), (dw, md, cd, 1)):
-                old_pass = (m[cl] > 0) if ok else (m[cl] >= 0)
-                merged_m = np.fmax(m[cl], new)
-                new_pass = (merged_m > 0) if ok else (merged_m >= 0)
-                w.closed_loop += int((new_pass & ~old_pass).sum())
-                m[cl] = merged_m
+    # The Lipschitz level's margins, then every further level on the rows still failing (certifier.cover.levels).
+    rows = levels.Rows(p, cx, hx, c, hw, k, lip, any_viol)
+    levels.escalate(rows, levels.levels_of(ref), tree, distrust)
+    mb, mc, md, kappa = rows.mb, rows.mc, rows.md, rows.kappa
     margins = {"b_domain": mb, "c_output": mc, "d_relation": md}
     if probe is not None:
         probe[at] = np.where(np.isnan(mb) | np.isnan(mc) | np.isnan(md), -np.inf, np.minimum(np.minimum(mb, mc), md))
@@ -522,12 +460,12 @@ def _check_leaves(p, ref: Refinement, lvl, li, is_root, st: StepResult, collect:
             st.failures.append(np.concatenate([x[bad], xh[bad], uh[bad], hw[bad]], axis=1)[:collect])
     fi = np.nonzero(final)[0]
     if len(fi):
-        kbound = ("lipschitz", "interval", "linear")
 
         def explain(name: str, j: int, margin: float) -> dict:
             """Leaf row ``j``'s margin as the terms of its Lipschitz-form bound with its kappa."""
-            terms = ev.terms(rx, rxh, ru, kappa, np.array([j]))[name]
-            return M.breakdown(p, name, terms, 0, rx[j], rxh[j], ru[j], kappa[j], kbound[kwin[j]], margin)
+            terms = lip.terms(rx, rxh, ru, kappa, np.array([j]))[name]
+            kbound = levels.KAPPA_LEVELS[rows.kwin[j]]
+            return M.breakdown(p, name, terms, 0, rx[j], rxh[j], ru[j], kappa[j], kbound, margin)
 
         _tally(st, fi, margins, failed, viol, lvl, li, depth, x, xh, uh, hw, ref, explain)
     return l2, i2
@@ -589,53 +527,6 @@ def measure_split_weights(p, samples: int = 512) -> np.ndarray:
 def split_weights(p) -> list[float]:
     """``measure_split_weights`` rounded to 6 significant digits, as manifests store them."""
     return [float(f"{w:.6g}") for w in measure_split_weights(p)]
-
-
-class _Pair:
-    """The margins (b), (c) and the Lipschitz (d) of a batch of (leaf, input) rows for a given kappa."""
-
-    def __init__(self, p, x, k, y, yh, y_round, yh_round) -> None:
-        t, s = p.target, p.source
-        self.p, self.y, self.yh, self.y_round, self.yh_round = p, y, yh, y_round, yh_round
-        self.X_low, self.X_high = t.states.low, t.states.high
-        self.X_mag = float(np.max(np.abs(self.X_low) + np.abs(self.X_high)))
-        self.y_mag, self.yh_mag = row_max_abs(y), row_max_abs(yh)
-        finite_k = np.isfinite(row_max_abs(k))
-        self.finite_b = finite_k & np.isfinite(self.y_mag)
-        self.room = row_min(np.minimum(y - self.X_low, self.X_high - y))
-        hy, hyh = t.output(y, np), s.output(yh, np)
-        self.err = row_max_abs(hy - hyh)
-        self.out_round = (
-            M.case_rounding(hy, y) + t.lipschitz.h * y_round + M.case_rounding(hyh, yh) + s.lipschitz.h * yh_round
-        )
-        self.h_mags = (row_max_abs(hy), row_max_abs(hyh))
-        self.finite_c = self.finite_b & np.isfinite(self.yh_mag) & np.isfinite(self.err)
-        self.zy = p.zval(y, yh)
-        self.finite_d = finite_k & np.isfinite(self.zy)
-
-    def terms(self, rx, rxh, ru, kappa, rows=None) -> dict:
-        """The signed terms of (b), (c) and the Lipschitz (d) on ``rows`` (all when None)."""
-        p = self.p
-        sel = slice(None) if rows is None else rows
-        rho, rhoh = M.leaf_successor_radii(p, rx[sel], rxh[sel], ru[sel], kappa[sel])
-        dl = M.delta(p)
-        room, err, zy = self.room[sel], self.err[sel], self.zy[sel]
-        orad = M.successor_output_radius(p, rho, rhoh)
-        zrad = M.leaf_successor_z_radius(p, rho, rhoh)
-        return {
-            "b_domain": M.domain_terms(room, rho, dl, self.y_round[sel], self.y_mag[sel], self.X_mag),
-            "c_output": M.output_terms(p.eps, dl, err, orad, self.out_round[sel], *(h[sel] for h in self.h_mags)),
-            "d_relation": M.relation_terms(zy, zrad, dl, self.y_round[sel], self.yh_round[sel], p.Lz),
-        }
-
-    def margins(self, rx, rxh, ru, kappa, rows=None):
-        """(mb, mc, md, z(y, yh), room, output error) on ``rows`` (all when None)."""
-        sel = slice(None) if rows is None else rows
-        t = self.terms(rx, rxh, ru, kappa, rows)
-        mb = np.where(self.finite_b[sel], M.total(t["b_domain"]), np.nan)
-        mc = np.where(self.finite_c[sel], M.total(t["c_output"]), np.nan)
-        md = np.where(self.finite_d[sel], M.total(t["d_relation"]), np.nan)
-        return mb, mc, md, self.zy[sel], self.room[sel], self.err[sel]
 
 
 SKIP = 4  # splits at most done at once without checking the halves in between
