@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 from conftest import COARSE, build_linear
@@ -235,3 +236,60 @@ def test_the_declared_python_is_the_one_the_code_needs():
     assert any(d.startswith("tomli") and "python_version < '3.11'" in d for d in meta["optional-dependencies"]["train"])
     assert "Python 3.10+" in (ROOT / "README.md").read_text()
     assert "import tomli as tomllib" in (ROOT / "trainer" / "config.py").read_text()
+
+
+def test_the_calibration_blocks_spread_over_the_cover():
+    """C3 times block 0 and blocks spread evenly to the last before choosing the workers: a cover whose
+    work sits in a few middle blocks (relation coordinates) is seen, where block 0 alone takes no time."""
+    from certifier.run.engine import CALIBRATION_BLOCKS, calibration_blocks
+
+    assert calibration_blocks(0) == [] and calibration_blocks(1) == [0] and calibration_blocks(2) == [0, 1]
+    assert calibration_blocks(5) == [0, 1, 2, 3, 4]
+    many = calibration_blocks(1720)
+    assert len(many) == CALIBRATION_BLOCKS and many[0] == 0 and many[-1] == 1719
+    gaps = np.diff(many)
+    assert gaps.max() - gaps.min() <= 1  # evenly spread
+
+
+def test_the_estimate_is_of_the_blocks_left(monkeypatch):
+    import certifier.run.engine as E
+
+    class P:  # C2 has no rows: its estimate is 0
+        pass
+
+    monkeypatch.setattr(E.os, "cpu_count", lambda: 4)
+    cost = {"initial_pairs": 0}
+    blocks = [(i, i + 1) for i in range(100)]
+    workers, est, c2 = E.estimate(P(), cost, blocks, E.Options(), 0.5, remaining=92)
+    assert (workers, est, c2) == (4, 0.5 * 92 / 4, 0.0)
+    workers, est, _ = E.estimate(P(), cost, blocks, E.Options(), 1e-4, remaining=92)
+    assert workers == 1 and est == pytest.approx(1e-4 * 92)  # a pool would not pay
+    workers, _, _ = E.estimate(P(), cost, blocks, E.Options(workers=3), 1e-4, remaining=92)
+    assert workers == 3  # asked for
+
+
+@pytest.mark.slow  # two runs, one with a pool
+def test_c3_that_outruns_its_estimate_in_process_goes_to_a_pool(tmp_path, monkeypatch):
+    """The estimate chose this process (here: forced), C3 runs past parallel_min_seconds (here 0) with
+    blocks left: the rest run on a pool of every core, it is said, and the report is the in-process one."""
+    import certifier.run.engine as E
+    from certifier.load import load
+    from certifier.report import build_report
+
+    monkeypatch.setattr(E.os, "cpu_count", lambda: 2)
+    paths = build_linear(tmp_path, grid=dict(COARSE, min_state_step=0.02, min_input_step=0.02))
+    alone = E.run(load(*paths), E.Options(workers=1, chunk_size=300))
+    real = E.estimate
+    monkeypatch.setattr(E, "estimate", lambda *a, **k: (1, *real(*a, **k)[1:]))
+    said: list[str] = []
+    spilled = E.run(load(*paths), E.Options(chunk_size=300, parallel_min_seconds=0.0), say=said.append)
+    assert spilled.backend["backend"] == "local" and spilled.backend["workers"] == 2
+    assert any("blocks left run on 2 workers" in s for s in said), said
+    assert alone.backend["backend"] == "in-process"
+
+    def stable(out):
+        doc = build_report(load(*paths), out, {})
+        doc.pop("meta")
+        return doc
+
+    assert stable(spilled) == stable(alone)

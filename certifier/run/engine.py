@@ -122,19 +122,37 @@ def refuse_if_too_expensive(cost: dict, opts: Options) -> None:
             )
 
 
-def estimate(p: Problem, cost: dict, blocks: list, opts: Options, first_seconds: float) -> tuple[int, float, float]:
-    """(workers, estimated seconds, of which C2) from one timed C3 block and z on one chunk of C2 rows."""
+CALIBRATION_BLOCKS = 8  # C3 blocks timed in this process before choosing the workers, at most
+
+
+def calibration_blocks(count: int, sample: int = CALIBRATION_BLOCKS) -> list[int]:
+    """The blocks timed first, in order: block 0, then blocks spread evenly over the rest (the last
+    included). A cover whose work sits in a few blocks (relation coordinates: the blocks through R's slab)
+    is seen by the spread where the first block alone, at the cover's corner, takes no time."""
+    if count <= 0:
+        return []
+    k = min(sample, count)
+    return sorted({0, *(round(i * (count - 1) / max(k - 1, 1)) for i in range(1, k))})
+
+
+def estimate(
+    p: Problem, cost: dict, blocks: list, opts: Options, first_seconds: float, remaining: int | None = None
+) -> tuple[int, float, float]:
+    """(workers, estimated seconds, of which C2) from the mean time of the timed C3 blocks
+    (``first_seconds``) for the ``remaining`` blocks (all but one when not given) and z on one chunk of
+    C2 rows."""
     rows = min(cost["initial_pairs"], opts.chunk_size)
     tz = time.perf_counter()
     if rows:
         w = p.witnesses[np.arange(rows) % len(p.witnesses)]
         p.zval(w, np.repeat(p.s0grid.centres(np.zeros((1, p.s0grid.counts.size), dtype=np.int64)), rows, 0))
     c2_est = (time.perf_counter() - tz) * cost["initial_pairs"] / max(rows, 1)
+    rest = len(blocks) - 1 if remaining is None else remaining
     workers = opts.workers or os.cpu_count() or 1
-    workers = max(1, min(workers, len(blocks) - 1)) if len(blocks) > 1 else 1
-    if not opts.workers and first_seconds * (len(blocks) - 1) < opts.parallel_min_seconds:
+    workers = max(1, min(workers, rest)) if rest > 0 else 1
+    if not opts.workers and first_seconds * rest < opts.parallel_min_seconds:
         workers = 1  # by default, no pool where starting it would cost more than it saves
-    return workers, first_seconds * (len(blocks) - 1) / workers + c2_est, c2_est
+    return workers, first_seconds * rest / workers + c2_est, c2_est
 
 
 class Rate:
@@ -200,7 +218,11 @@ def grid_step(
     estimated: float | None = None,
 ) -> StepResult:
     """C3 over every block not in ``done``; each finished block is recorded in the checkpoint;
-    ``backend`` receives where the blocks ran (for the report's meta)."""
+    ``backend`` receives where the blocks ran (for the report's meta). Where the estimate chose this
+    process by default on a machine with more cores, and C3 runs past ``parallel_min_seconds`` with
+    blocks left, the rest go to a pool of every core (the timed blocks missed where the work sits:
+    relation coordinates put it in the few blocks through R). Results add up order-free: the report
+    is the same wherever each block ran."""
     tasks = {i: (a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i not in done}
     payload = payload_of(loaded, p)
     client = None
@@ -214,27 +236,41 @@ def grid_step(
     rate = Rate(len(results))
     if progress:
         progress(len(results), len(blocks), sum(r.cells for r in results.values()))
+    cores = os.cpu_count() or 1
+    spill = client is None and workers == 1 and not opts.workers and cores > 1 and len(tasks) > 2
+    until = time.perf_counter() + opts.parallel_min_seconds
     try:
-        with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
-            for i, res in stream:
-                results[i] = res
-                if ckpt:
-                    ckpt.record(i, res)
-                line = rate.correction(len(results), len(blocks), estimated)
-                if line:
-                    say(line)
-                if progress:
-                    progress(len(results), len(blocks), res.cells)
+        while tasks:
+            with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
+                for i, res in stream:
+                    results[i] = res
+                    if ckpt:
+                        ckpt.record(i, res)
+                    line = rate.correction(len(results), len(blocks), estimated)
+                    if line:
+                        say(line)
+                    if progress:
+                        progress(len(results), len(blocks), res.cells)
+                    if spill and time.perf_counter() > until and len(results) < len(blocks) - 1:
+                        break
+            tasks = {i: t for i, t in tasks.items() if i not in results}
+            if tasks:  # spilled: the in-process run took longer than the estimate
+                spill, workers = False, min(cores, len(tasks))
+                backend.update(backend="local", workers=workers)
+                say(f"C3 takes longer than estimated: the {len(tasks):,} blocks left run on {workers} workers")
     except (KeyboardInterrupt, Terminated) as exc:
-        if ckpt:
-            raise type(exc)(
-                f"{len(results)} of {len(blocks)} blocks are saved in {ckpt.path}; rerun the same command to resume"
-            ) from None
-        raise
+        raise resumable(exc, ckpt, len(results), len(blocks)) from None
     finally:
         if client is not None:
             client.close()
     return total(results[i] for i in range(len(blocks)))
+
+
+def resumable(exc: BaseException, ckpt: Checkpoint | None, saved: int, count: int) -> BaseException:
+    """An interruption, saying how to resume where a checkpoint holds the finished blocks."""
+    if ckpt is None:
+        return exc
+    return type(exc)(f"{saved} of {count} blocks are saved in {ckpt.path}; rerun the same command to resume")
 
 
 def payload_of(loaded: Loaded, p: Problem) -> Payload:
@@ -343,16 +379,24 @@ def run(
         if ckpt.rejected:
             say(f"checkpoint: {ckpt.rejected} line(s) of {ckpt.path} did not verify; their blocks are computed again")
     try:
-        if 0 not in done:  # calibrate on the first block (it counts: nothing is computed twice)
-            tc = time.perf_counter()
-            done[0] = c3_block(p, *blocks[0], opts.chunk_size)
-            if ckpt:
-                ckpt.record(0, done[0])
-            first_seconds = max(time.perf_counter() - tc, 1e-6)
+        if 0 not in done:  # calibrate on a spread of blocks (they count: nothing is computed twice)
+            spent: list[float] = []
+            try:
+                for i in calibration_blocks(len(blocks)):
+                    tc = time.perf_counter()
+                    done[i] = c3_block(p, *blocks[i], opts.chunk_size)
+                    if ckpt:
+                        ckpt.record(i, done[i])
+                    spent.append(time.perf_counter() - tc)
+                    if sum(spent) >= opts.parallel_min_seconds:  # a pool pays already: time no more here
+                        break
+            except (KeyboardInterrupt, Terminated) as exc:
+                raise resumable(exc, ckpt, len(done), len(blocks)) from None
+            first_seconds = max(sum(spent) / len(spent), 1e-6)
         else:
             first_seconds = 0.0
             say(f"resuming from {ckpt.path}: {len(done):,} of {len(blocks):,} blocks already done")
-        workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds)
+        workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done))
         cost["estimated_seconds"] = round(est, 1)
         say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
         c2 = check_c2(p, opts.chunk_size)
