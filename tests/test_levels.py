@@ -83,6 +83,7 @@ class Spy(L.Level):
     records the rows it is given and what they looked like then."""
 
     name, gives = "closed_loop", ("kappa", "z", "margins")
+    code = 2  # a level that gives kappa needs a report field for its wins: "linear" (it never wins)
 
     def __init__(self):
         self.rows, self.bad = 0, []

@@ -137,7 +137,7 @@ class Level:
     ``KAPPA_LEVELS``."""
 
     name = ""
-    code = -1
+    code: int | None = None  # only the levels that give kappa have one
     gives: tuple[str, ...] = ()
 
     def candidates(self, r: Rows, rows: np.ndarray) -> np.ndarray:
@@ -230,6 +230,7 @@ def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> 
             continue
         kap = np.fmin(r.kappa[rows], kap)
         better = kap < r.kappa[rows]
+        assert lv.code is not None, f"level {lv.name} gives kappa but has no code in KAPPA_LEVELS"
         r.kwin[rows[better]] = lv.code
         r.kappa[rows] = kap
         r.remargin(rows[better])

@@ -25,6 +25,7 @@ import platform
 import stat
 from pathlib import Path
 
+from cases.registry import NSR_PACKAGES
 from certifier.results import StepResult
 from formats.errors import FormatError
 
@@ -36,11 +37,20 @@ CODE_ROOT = Path(__file__).resolve().parents[2]
 
 
 def code_files() -> list[Path]:
-    """The sources of the code that computes results: every ``*.py`` under formats/, cases/ and certifier/,
-    subpackages included, in a fixed order."""
-    return [
-        path for package in ("formats", "cases", "certifier") for path in sorted((CODE_ROOT / package).rglob("*.py"))
-    ]
+    """The sources of the code that may compute results: every ``*.py`` of every nsr package (formats/,
+    cases/, certifier/, and trainer/ and simulate/ too, since case code may import them: the import watch of
+    ``cases.registry`` trusts all of ``NSR_PACKAGES``), subpackages included, in a fixed order."""
+    return [path for package in NSR_PACKAGES for path in sorted((CODE_ROOT / package).rglob("*.py"))]
+
+
+def _version(dist: str) -> str:
+    """An installed distribution's version, without importing it ("absent" where it is not installed)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "absent"
 
 
 def code_fingerprint() -> str:
@@ -53,6 +63,7 @@ def code_fingerprint() -> str:
     for path in code_files():
         h.update(path.relative_to(CODE_ROOT).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(f"nsr {__version__} numpy {numpy.__version__} python {platform.python_version()}".encode())
+    h.update(f" onnx {_version('onnx')} onnxruntime {_version('onnxruntime')}".encode())
     return h.hexdigest()
 
 
