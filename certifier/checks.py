@@ -21,6 +21,7 @@ from certifier.bounds.rows import row_max, row_max_abs, row_min
 from certifier.cover.grids import t_cover
 from certifier.cover.refine import Refinement, refine_block
 from certifier.load import Loaded, with_spec
+from certifier.machine import require_ieee
 from certifier.problem import Problem
 from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
 from formats.model import clamp_range
@@ -553,10 +554,14 @@ def _worst_order(margin: np.ndarray, cell_idx: np.ndarray, uj: np.ndarray) -> np
 
 
 def c3_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) -> StepResult:
-    """C3 on the T-cover cells of base indices [start, stop): refined when the problem says so."""
+    """C3 on the T-cover cells of base indices [start, stop): refined when the problem says so; the
+    arithmetic tested after it in the process that computed it (a worker's, say)."""
     if p.refine is not None:
-        return refine_block(p, start, stop, chunk, collect)
-    return step_block(p, start, stop, chunk, collect)
+        out = refine_block(p, start, stop, chunk, collect)
+    else:
+        out = step_block(p, start, stop, chunk, collect)
+    require_ieee(f"after C3 block [{start}, {stop})")
+    return out
 
 
 def merge_blocks(results) -> StepResult:

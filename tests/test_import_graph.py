@@ -91,7 +91,7 @@ def test_the_certifier_has_no_import_cycle():
 LAYERS = {
     "bounds": {"margins"},
     "cover": {"bounds", "margins", "results"},
-    "run": {"bounds", "cover", "margins", "results", "problem", "checks", "load"},
+    "run": {"bounds", "cover", "machine", "margins", "results", "problem", "checks", "load"},
 }
 
 

@@ -24,6 +24,7 @@ from certifier.bounds.lipschitz import Bounds
 from certifier.checks import CheckResult, c3_block, c3_result, check_c0, check_c1, check_c2
 from certifier.cover.grids import t_cover
 from certifier.load import Loaded, with_spec
+from certifier.machine import require_ieee
 from certifier.problem import Problem, block_cells, plan
 from certifier.results import StepResult, total
 from certifier.run.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
@@ -324,11 +325,13 @@ def run(
 ) -> Outcome:
     """Run the checks; ``say`` receives diagnostics, ``progress(done_blocks, total, cells)``."""
     t0 = time.perf_counter()
+    require_ieee("at the start of the run")  # the case's code has run already (it was loaded)
     c0, zb, kb = check_c0(loaded, opts.refine)
     out = Outcome([c0], zb, kb)
     if not c0.passed and opts.fail_fast:
         return out.stopped(t0)
     c1 = check_c1(loaded, opts.audit_samples)
+    require_ieee("after C1")
     out.checks.append(c1)
     if not c1.passed:  # nothing below is meaningful with wrong inputs
         return out.stopped(t0)
@@ -400,6 +403,7 @@ def run(
         cost["estimated_seconds"] = round(est, 1)
         say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
         c2 = check_c2(p, opts.chunk_size)
+        require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
             return out.stopped(t0)
@@ -407,6 +411,7 @@ def run(
     finally:
         if ckpt:
             ckpt.close()
+    require_ieee("after C3")
     out.checks.append(c3_result(merged, p.refine))
     fail_c1_on_form_miss(c1, merged)
     if merged.tree is not None:  # memory held at once: depends on the chunk size, so meta only
