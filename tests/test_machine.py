@@ -105,7 +105,10 @@ def _case_that_sets_rounding(tmp_path: Path, where: str) -> tuple[Path, Path]:
     the target's step in every process but this one (the pool's workers)."""
     model, manifest = build_linear(tmp_path, grid=COARSE)
     if where == "at load":
-        body = SET_ROUNDING.format(mode=FE["upward"]) + "\nimport cases\n\n\ndef make():\n    return cases.load('linear')\n"
+        body = (
+            SET_ROUNDING.format(mode=FE["upward"])
+            + "\nimport cases\n\n\ndef make():\n    return cases.load('linear')\n"
+        )
     else:
         body = textwrap.dedent(f"""
             import ctypes
