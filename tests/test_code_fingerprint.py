@@ -10,6 +10,8 @@ import pkgutil
 import shutil
 from pathlib import Path
 
+import pytest
+
 from cases.registry import NSR_PACKAGES
 from certifier.run import checkpoint
 
@@ -36,15 +38,21 @@ def test_every_importable_module_is_hashed():
     assert any(p.parts[-2:] == ("trainer", "guess.py") for p in hashed)
 
 
-def test_a_trusted_package_outside_the_certifier_changes_the_fingerprint(tmp_path, monkeypatch):
-    """Case code may import trainer/ (cases.registry trusts it): a byte changed there is other code."""
+@pytest.fixture
+def code_copy(tmp_path, monkeypatch) -> Path:
+    """A copy of nsr's packages that the fingerprint reads instead of the installed ones."""
     for package in NSR_PACKAGES:
         shutil.copytree(
             checkpoint.CODE_ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__")
         )
     monkeypatch.setattr(checkpoint, "CODE_ROOT", tmp_path)
+    return tmp_path
+
+
+def test_a_trusted_package_outside_the_certifier_changes_the_fingerprint(code_copy):
+    """Case code may import trainer/ (cases.registry trusts it): a byte changed there is other code."""
     before = checkpoint.code_fingerprint()
-    target = tmp_path / "trainer" / "guess.py"
+    target = code_copy / "trainer" / "guess.py"
     target.write_bytes(target.read_bytes() + b"\n")
     assert checkpoint.code_fingerprint() != before
 
@@ -56,16 +64,11 @@ def test_the_onnx_versions_are_in_the_fingerprint(monkeypatch):
     assert checkpoint.code_fingerprint() != before
 
 
-def test_a_byte_changed_in_a_subpackage_changes_the_fingerprint(tmp_path, monkeypatch):
-    for package in NSR_PACKAGES:
-        shutil.copytree(
-            checkpoint.CODE_ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__")
-        )
-    monkeypatch.setattr(checkpoint, "CODE_ROOT", tmp_path)
+def test_a_byte_changed_in_a_subpackage_changes_the_fingerprint(code_copy):
     before = checkpoint.code_fingerprint()
-    target = tmp_path / "certifier" / "cover" / "refine.py"
+    target = code_copy / "certifier" / "cover" / "refine.py"
     target.write_bytes(target.read_bytes() + b"\n")
     changed = checkpoint.code_fingerprint()
     assert changed != before
-    target.rename(tmp_path / "certifier" / "cover" / "refined.py")  # a renamed file is other code too
+    target.rename(code_copy / "certifier" / "cover" / "refined.py")  # a renamed file is other code too
     assert checkpoint.code_fingerprint() not in (before, changed)

@@ -214,6 +214,16 @@ def levels_of(ref) -> tuple[Level, ...]:
     return tuple(out)
 
 
+def _asked(levels: tuple[Level, ...], bound: str, r: Rows, open_):
+    """The levels that give ``bound``, in order, each with its candidates among the rows open when it is
+    reached (``open_()`` is asked again after every level: the one before may have decided rows)."""
+    for lv in levels:
+        if bound in lv.gives:
+            rows = lv.candidates(r, open_())
+            if len(rows):
+                yield lv, rows
+
+
 def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> None:
     """Every level in order on the rows still failing: kappa first (the Lipschitz form's margins redone
     with a tighter kappa), then (d)'s lower bound of z over the successor box, then the levels that bound
@@ -221,10 +231,7 @@ def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> 
     the closed loop's audit found outside its forms are marked in ``distrust``."""
     wins = tree.wins
     open_ = lambda: np.nonzero(~r.passing() & ~r.settled)[0]  # noqa: E731
-    for lv in (lv for lv in levels if "kappa" in lv.gives):
-        rows = lv.candidates(r, open_())
-        if not len(rows):
-            continue
+    for lv, rows in _asked(levels, "kappa", r, open_):
         kap = lv.kappa(r, rows)
         if kap is None:
             continue
@@ -254,10 +261,7 @@ def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> 
     r.md = np.where(r.lip.finite_d, r.md, np.nan)
     wins.b.add("lipschitz", int((r.mb >= 0).sum()))
     wins.c.add("lipschitz", int((r.mc >= 0).sum()))
-    for lv in (lv for lv in levels if "margins" in lv.gives):
-        rows = lv.candidates(r, open_())
-        if not len(rows):
-            continue
+    for lv, rows in _asked(levels, "margins", r, open_):
         got = lv.margins(r, rows)
         if got is None:
             continue
