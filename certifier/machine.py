@@ -6,9 +6,11 @@ with -ffast-math sets flush-to-zero (FTZ) and denormals-are-zero (DAZ) when it i
 ``torch.set_flush_denormal(True)`` sets both, and ``fesetround`` (libm, reachable through ctypes) changes
 the rounding direction. Under FTZ a negative margin of subnormal size becomes -0.0, which passes
 ``>= 0``; under a directed rounding a multiply-add bound can round inward. So the environment is tested
-by arithmetic whose correct results are known exactly, at the start of a run, after the code of the case
-has run (C1, C2) and after every C3 block in whichever process computed it; a run whose process fails the
-test stops with an internal error (exit 4), never with a verdict.
+by arithmetic whose correct results are known exactly (elementwise in the calling thread, and through a
+matrix product that a threaded BLAS runs on its own threads too), at the start of a run, after C1, before
+onnxruntime's first session (which clears FTZ/DAZ in its thread), after C2 and C3, and after every C3
+block in whichever process computed it; a run whose process fails the test stops with an internal error
+(exit 4), never with a verdict.
 """
 
 from __future__ import annotations
@@ -26,9 +28,28 @@ def _bits_are(values: np.ndarray, expected: float) -> bool:
     return bool(np.all(values.view(np.uint64) == np.array([expected]).view(np.uint64)[0]))
 
 
+def _matmul_probe() -> np.ndarray:
+    """A matrix product whose exact entries are known, large enough that a threaded BLAS splits it over its
+    threads (which keep the rounding and underflow modes they were started with, whatever this thread's):
+    rows of four kinds, each with one rounding event at most, in any summation order and with or without
+    fused multiply-adds, against a column of ones. Entries exactly: 1 (a tie, 1 + 2^-53: upward rounding
+    moves it), -1 (downward), 1 + 2^-52 (from 1 + 0.75 2^-52: toward zero or downward moves it) and
+    64 * 2^-1060 = 2^-1054 (subnormal operands and partial sums: FTZ or DAZ zero it)."""
+    rows, k, cols = 256, 64, 256  # 4.2 M multiply-adds, over OpenBLAS's threading threshold (65536 * 4)
+    a = np.zeros((rows, k))
+    a[0::4, :2] = (1.0, 2.0**-53)
+    a[1::4, :2] = (-1.0, -(2.0**-53))
+    a[2::4, :2] = (1.0, 0.75 * 2.0**-52)
+    a[3::4, :] = 2.0**-1060
+    return a @ np.ones((k, cols))
+
+
+MATMUL_EXPECTED = (1.0, -1.0, 1.0 + 2.0**-52, 2.0**-1054)
+
+
 def _probes() -> list[str]:
-    """What is wrong with this process's float64 arithmetic, as tested by numpy (its scalar and its SIMD
-    loops: the arrays are long enough for both); empty when nothing is."""
+    """What is wrong with this process's float64 arithmetic, as tested by numpy's elementwise loops in
+    this thread and by a matrix product (BLAS, perhaps on threads of its own); empty when nothing is."""
     n = 64
     wrong = []
     one = np.ones(n)
@@ -42,6 +63,11 @@ def _probes() -> list[str]:
         wrong.append("subnormal results are flushed to zero (FTZ)")
     if not _bits_are(np.full(n, 2.0**-1074) * np.full(n, 2.0**60), 2.0**-1014):
         wrong.append("subnormal operands are read as zero (DAZ)")
+    product = _matmul_probe()
+    if not all(_bits_are(product[i::4], want) for i, want in enumerate(MATMUL_EXPECTED)):
+        wrong.append(
+            "a matrix product (BLAS, on its own threads perhaps) does not round to nearest with gradual underflow"
+        )
     return wrong
 
 

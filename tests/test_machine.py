@@ -33,8 +33,8 @@ ctypes.CDLL(ctypes.util.find_library("m")).fesetround({mode})
 """
 
 
-def _in_a_fresh_process(code: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
+def _in_a_fresh_process(code: str, **env_vars: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), **env_vars)
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
 
 
@@ -63,6 +63,31 @@ def test_a_rounding_direction_other_than_nearest_is_named(mode, named):
     out = _in_a_fresh_process(code)
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith("refused: planted:") and named in out.stdout, out.stdout
+
+
+def _openblas() -> bool:
+    import numpy as np
+
+    return "openblas" in str(np.show_config(mode="dicts")["Build Dependencies"]["blas"].get("name", "")).lower()
+
+
+@needs_fenv
+@pytest.mark.skipif(not _openblas() or (os.cpu_count() or 1) < 2, reason="needs numpy on OpenBLAS and 2 cores")
+def test_blas_threads_started_under_another_rounding_are_seen():
+    """OpenBLAS's threads keep the mode they were started with: upward rounding set before numpy starts
+    them and then reset in this thread only is seen by the matrix-product probe (and only by it)."""
+    code = SET_ROUNDING.format(mode=FE["upward"]) + textwrap.dedent("""
+        import numpy as np
+        np.ones((512, 512)) @ np.ones((512, 512))  # the BLAS threads run now
+        ctypes.CDLL(ctypes.util.find_library("m")).fesetround(0)
+        from certifier import machine
+        print(machine._probes())
+    """)
+    threaded = _in_a_fresh_process(code, OPENBLAS_NUM_THREADS="2")
+    assert threaded.returncode == 0, threaded.stderr
+    assert "a matrix product (BLAS" in threaded.stdout and "directed" not in threaded.stdout, threaded.stdout
+    single = _in_a_fresh_process(code, OPENBLAS_NUM_THREADS="1")  # every product in this thread: reset too
+    assert single.stdout.strip() == "[]", single.stdout + single.stderr
 
 
 def test_flush_to_zero_and_denormals_are_zero_are_named():
@@ -96,8 +121,15 @@ def test_a_run_tests_the_arithmetic_after_every_stage_that_runs_case_code(tmp_pa
     monkeypatch.setattr(C, "require_ieee", record)
     out = E.run(load(*build_linear(tmp_path, grid=COARSE)), E.Options(workers=1))
     assert out.passed
-    assert seen[:2] == ["at the start of the run", "after C1"] and seen[-1] == "after C3"
-    assert "after C2" in seen and any(s.startswith("after C3 block [") for s in seen), seen
+    stages = [s for s in seen if not s.startswith("after C3 block [")]
+    assert stages == [
+        "at the start of the run",
+        "after C1",
+        "before the onnxruntime cross-check",
+        "after C2",
+        "after C3",
+    ]
+    assert len(seen) > len(stages), seen  # and every block
 
 
 def _case_that_sets_rounding(tmp_path: Path, where: str) -> tuple[Path, Path]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import importlib.util
 import json
 import os
 import platform
@@ -33,14 +34,30 @@ FORMAT = "nsr-checkpoint"
 VERSION = "1.0"
 
 
-CODE_ROOT = Path(__file__).resolve().parents[2]
+def code_roots() -> dict[str, list[Path]]:
+    """The folders each nsr package is imported from in this process, as the import system finds them (an
+    older copy earlier on ``sys.path`` is the one that runs, so it is the one hashed)."""
+    roots = {}
+    for package in NSR_PACKAGES:
+        spec = importlib.util.find_spec(package)
+        if spec is not None and spec.submodule_search_locations:
+            roots[package] = [Path(p).resolve() for p in spec.submodule_search_locations]
+    return roots
 
 
-def code_files() -> list[Path]:
-    """The sources of the code that may compute results: every ``*.py`` of every nsr package (formats/,
-    cases/, certifier/, and trainer/ and simulate/ too, since case code may import them: the import watch of
-    ``cases.registry`` trusts all of ``NSR_PACKAGES``), subpackages included, in a fixed order."""
-    return [path for package in NSR_PACKAGES for path in sorted((CODE_ROOT / package).rglob("*.py"))]
+def code_files(roots: dict[str, list[Path]] | None = None) -> list[tuple[str, Path]]:
+    """The files of the code that may compute results, as (name, path) in a fixed order: every file of every
+    nsr package (formats/, cases/, certifier/, and trainer/ and simulate/ too, since case code may import
+    them: the import watch of ``cases.registry`` trusts all of ``NSR_PACKAGES``), subpackages included, and
+    not only ``*.py``: an extension module beside a source shadows it. ``__pycache__`` is left out (the
+    import system checks a cached file against its source's size and modification time)."""
+    out = []
+    for package, folders in (code_roots() if roots is None else roots).items():
+        for folder in folders:
+            for path in sorted(folder.rglob("*")):
+                if path.is_file() and "__pycache__" not in path.relative_to(folder).parts:
+                    out.append((f"{package}/{path.relative_to(folder).as_posix()}", path))
+    return out
 
 
 def _version(dist: str) -> str:
@@ -60,8 +77,8 @@ def code_fingerprint() -> str:
     from formats import __version__
 
     h = hashlib.sha256()
-    for path in code_files():
-        h.update(path.relative_to(CODE_ROOT).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    for name, path in code_files():
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(f"nsr {__version__} numpy {numpy.__version__} python {platform.python_version()}".encode())
     h.update(f" onnx {_version('onnx')} onnxruntime {_version('onnxruntime')}".encode())
     return h.hexdigest()

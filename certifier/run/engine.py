@@ -365,6 +365,8 @@ def run(
             f"adaptive initial cells: {cost['initial_pairs']:,} root (initial cell, witness) pairs, each cell halved "
             f"at most {p.c2_levels} times: {cost['initial_worst_case_pairs']:,} pairs in the worst case"
         )
+    # before onnxruntime's first session in this process, which clears FTZ/DAZ in the thread creating it
+    require_ieee("before the onnxruntime cross-check")
     out.crosscheck = crosscheck(p, loaded.model_bytes, loaded.model_path.name).to_json()
     out.cost = cost
     out.covers = {
