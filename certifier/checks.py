@@ -23,7 +23,7 @@ from certifier.cover.refine import Refinement, refine_block
 from certifier.load import Loaded, with_spec
 from certifier.machine import require_ieee
 from certifier.problem import Problem
-from certifier.results import GROUPS, SUBCHECKS, WORST, StepResult, total
+from certifier.results import GROUPS, SUBCHECKS, WORST, InitialResult, StepResult, total
 from formats.model import clamp_range
 
 
@@ -304,7 +304,21 @@ def initial_breakdown(p: Problem, c: np.ndarray, w: np.ndarray) -> dict:
 
 
 def check_c2(p: Problem, chunk: int) -> CheckResult:
-    """Every Xh0-cell has a witness x0 in X0 related to all of it.
+    """C2 in this process: every Xh0-cell has a witness x0 in X0 related to all of it (``initial_block``
+    over every root initial cell, then ``initial_result``)."""
+    return initial_result(p, initial_block(p, 0, p.s0grid.size, chunk))
+
+
+def initial_blocks(p: Problem, count: int) -> list[tuple[int, int]]:
+    """The root initial cells in ``count`` contiguous ranges of flat indices (fewer where there are fewer cells)."""
+    n = p.s0grid.size
+    edges = sorted({round(i * n / max(1, min(count, n))) for i in range(max(1, min(count, n)) + 1)})
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def initial_block(p: Problem, start: int, stop: int, chunk: int) -> InitialResult:
+    """C2 on the root initial cells of flat indices [start, stop): their best witnesses, and with adaptive
+    initial cells their children where they fail only for their width.
 
     Initial cells are streamed by index in chunks; only counts, the minimum and the worst rows are
     kept, so memory does not grow with the number of cells. With adaptive initial cells
@@ -313,17 +327,13 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
     half the step, down to ``c2_levels`` halvings; each child is checked on its own, with its own best
     witness. The children of a cell tile it exactly (the finer grid's cells, with its own widened
     radius), so every point of Xh0 lies in a checked cell; each cell's outcome depends on the cell
-    alone, so the counts are the same for any chunk size."""
-    res = CheckResult("C2", "initial: every source initial cell has a related witness", True)
+    alone, so the results add up to the same for any chunk size and any split into blocks."""
     grid = p.s0grid
-    n_cells = grid.size
     W = p.witnesses
     hw = p.target.output(W, np)
     wper = max(1, min(len(W), chunk))
     cper = max(1, chunk // wper)
-    counts = {"failed": 0, "violated": 0, "nonfinite": 0, "split": 0, "leaves": 0, "evaluated": 0}
-    lowest = np.inf
-    worst: dict[str, list] = {}
+    res = InitialResult()
     levels = int(p.c2_levels)
     if levels:  # a cell's children: 2 i + j along the dimensions of positive width (AxisGrid.finer), i elsewhere
         along = grid.split_dims()
@@ -335,53 +345,63 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
 
     def visit(level: int, idx: np.ndarray) -> None:
         """Check the cells ``idx`` (multi-indices on the grid of ``level`` halvings); split or count them."""
-        nonlocal lowest
         g = grid if level == 0 else grid.finer(level)
         q = p if level == 0 else dataclasses.replace(p, s0grid=g, r0=g.radius)
         for s in range(0, len(idx), cper):
             sub = idx[s : s + cper]
             c = g.centres(sub)
             best, best_w, centre_ok, exact, nf = best_witnesses(q, c, wper, hw)
-            counts["evaluated"] += len(c) * len(W)
+            res.evaluated += len(c) * len(W)
             failed = ~(best > 0) & ~exact
             viol = failed & ~centre_ok
             split = failed & ~viol & (level < levels)
             if split.any():
-                counts["split"] += int(split.sum())
+                res.split += int(split.sum())
                 todo = sub[split]
                 for a in range(0, len(todo), parents):
                     kids = (mult * todo[a : a + parents][:, None, :] + offsets[None]).reshape(-1, len(mult))
                     visit(level + 1, kids)
             final = ~split
-            counts["leaves"] += int(final.sum())
-            counts["nonfinite"] += nf
+            res.leaves += int(final.sum())
+            res.nonfinite += nf
             failed, viol = failed & final, viol & final
-            counts["failed"] += int(failed.sum())
-            counts["violated"] += int(viol.sum())
+            res.failed += int(failed.sum())
+            res.violated += int(viol.sum())
             if final.any():
-                lowest = min(lowest, float(np.min(best[final])))
+                res.lowest = min(res.lowest, float(np.min(best[final])))
             for group, mask in (("violated", viol), ("inconclusive", failed & ~viol), ("tightest", final)):
                 sel = np.nonzero(mask)[0]
                 # worst first, then by the cell's index (row-major, as the cells are numbered)
                 order = sel[np.lexsort((*sub[sel].T[::-1], best[sel]))[:WORST]]
-                rows = worst.setdefault(group, [])
-                rows.extend(
-                    {
-                        "key": (float(best[i]), level, tuple(int(a) for a in sub[i])),
-                        "centre": c[i].tolist(),
-                        "half_width": q.r0,
-                        "level": level,
-                        "best_witness": W[best_w[i]].tolist(),
-                        "margin": float(best[i]),
-                        "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
-                    }
-                    for i in order
+                res.add_rows(
+                    group,
+                    [
+                        {
+                            "key": (float(best[i]), level, tuple(int(a) for a in sub[i])),
+                            "centre": c[i].tolist(),
+                            "half_width": q.r0,
+                            "level": level,
+                            "best_witness": W[best_w[i]].tolist(),
+                            "margin": float(best[i]),
+                            "status": "violated" if viol[i] else ("inconclusive" if failed[i] else "pass"),
+                        }
+                        for i in order
+                    ],
                 )
-                worst[group] = sorted(rows, key=lambda r: r["key"])[:WORST]
 
-    for s in range(0, n_cells, cper):
-        ids = np.arange(s, min(s + cper, n_cells), dtype=np.int64)
+    for s in range(start, stop, cper):
+        ids = np.arange(s, min(s + cper, stop), dtype=np.int64)
         visit(0, np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
+    require_ieee(f"after C2 block [{start}, {stop})")
+    return res
+
+
+def initial_result(p: Problem, merged: InitialResult) -> CheckResult:
+    """C2's check result from every root initial cell's results added up: counts, the smallest margin,
+    the worst rows (the failing ones with their margins as terms: a few evaluations here) and reasons."""
+    res = CheckResult("C2", "initial: every source initial cell has a related witness", True)
+    grid, levels, n_cells = p.s0grid, int(p.c2_levels), int(p.s0grid.size)
+    worst = {g: [dict(r) for r in rows] for g, rows in merged.worst.items()}
     for rows in worst.values():  # the kept failing rows' margins as terms (a few evaluations)
         for row in rows:
             if row["status"] != "pass" and np.isfinite(row["margin"]):
@@ -389,17 +409,17 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
                 q = p if row["level"] == 0 else dataclasses.replace(p, s0grid=g, r0=g.radius)
                 row["terms"] = initial_breakdown(q, np.array(row["centre"]), np.array(row["best_witness"]))
     res.counts = {
-        "initial_cells": int(n_cells),
-        "witnesses": int(len(W)),
-        "pairs": int(counts["evaluated"]),
-        "failed": counts["failed"],
-        "violated": counts["violated"],
-        "inconclusive": counts["failed"] - counts["violated"],
-        "nonfinite": counts["nonfinite"],
+        "initial_cells": n_cells,
+        "witnesses": int(len(p.witnesses)),
+        "pairs": int(merged.evaluated),
+        "failed": merged.failed,
+        "violated": merged.violated,
+        "inconclusive": merged.failed - merged.violated,
+        "nonfinite": merged.nonfinite,
     }
     if levels:
-        res.counts |= {"split": counts["split"], "leaves": counts["leaves"], "max_halvings": levels}
-    res.margins = {"min_best_witness_margin": None if not np.isfinite(lowest) else lowest}
+        res.counts |= {"split": merged.split, "leaves": merged.leaves, "max_halvings": levels}
+    res.margins = {"min_best_witness_margin": None if not np.isfinite(merged.lowest) else merged.lowest}
     res.worst = {
         "initial": {
             g: [{k: v for k, v in r.items() if k != "key" and (levels or k != "level")} for r in rows]
@@ -407,21 +427,21 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
             if rows
         }
     }
-    if counts["nonfinite"]:
+    if merged.nonfinite:
         res.passed = False
         res.reasons.append(
-            f"{counts['nonfinite']} (initial cell, witness) evaluations gave NaN or infinite values (z or the outputs)"
+            f"{merged.nonfinite} (initial cell, witness) evaluations gave NaN or infinite values (z or the outputs)"
         )
-    if counts["failed"]:
+    if merged.failed:
         res.passed = False
         cells = (
             f"{n_cells} source initial cells"
-            if not counts["split"]
-            else f"{counts['leaves']} source initial cells (after splitting)"
+            if not merged.split
+            else f"{merged.leaves} source initial cells (after splitting)"
         )
         res.reasons.append(
-            f"{counts['failed']} of {cells} have no witness related to the whole cell "
-            f"({counts['violated']} violated: no witness relates even the centre)"
+            f"{merged.failed} of {cells} have no witness related to the whole cell "
+            f"({merged.violated} violated: no witness relates even the centre)"
         )
     return res
 
@@ -564,6 +584,14 @@ def c3_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) ->
     return out
 
 
+def run_task(p: Problem, args: tuple) -> StepResult | InitialResult:
+    """One block of work as the backends ship it: C3's ``(start, stop, chunk[, collect])`` or C2's
+    ``("initial", start, stop, chunk)``."""
+    if args and args[0] == "initial":
+        return initial_block(p, *args[1:])
+    return c3_block(p, *args)
+
+
 def merge_blocks(results) -> StepResult:
     """All blocks' results added up (order-free)."""
     return total(results)
@@ -629,6 +657,10 @@ __all__ = [
     "check_c0",
     "check_c1",
     "check_c2",
+    "initial_block",
+    "initial_blocks",
+    "initial_result",
     "merge_blocks",
+    "run_task",
     "step_block",
 ]

@@ -310,6 +310,36 @@ class StepResult:
         return out
 
 
+@dataclass
+class InitialResult:
+    """C2 over a range of root initial cells (or, added up, over all of them): counts are sums, the
+    smallest best-witness margin a minimum, the worst rows per group merged by their key (margin, halvings,
+    cell index): order-free, so C2's report is the same for any chunk size, block split or worker count."""
+
+    evaluated: int = 0  # (cell, witness) pairs, at every halving
+    failed: int = 0
+    violated: int = 0
+    nonfinite: int = 0
+    split: int = 0
+    leaves: int = 0
+    lowest: float = math.inf
+    worst: dict[str, list[dict]] = field(default_factory=dict)  # group -> rows, each with its sort "key"
+
+    COUNTS = ("evaluated", "failed", "violated", "nonfinite", "split", "leaves")
+
+    def __add__(self, other: InitialResult) -> InitialResult:
+        out = InitialResult(**{k: getattr(self, k) + getattr(other, k) for k in self.COUNTS})
+        out.lowest = min(self.lowest, other.lowest)
+        for g in GROUPS:
+            self_rows, other_rows = self.worst.get(g, []), other.worst.get(g, [])
+            if self_rows or other_rows:
+                out.worst[g] = merge_worst(self_rows + other_rows)
+        return out
+
+    def add_rows(self, group: str, rows: list[dict]) -> None:
+        self.worst[group] = merge_worst(self.worst.get(group, []) + rows)
+
+
 def total(results) -> StepResult:
     out = StepResult()
     for r in results:

@@ -240,3 +240,43 @@ def test_a_zero_width_dimension_gives_two_children_not_four():
     r = rs[0]
     assert r.counts["split"] > 0 and r.counts["leaves"] == g.size + r.counts["split"]
     assert rs[1].counts == r.counts and rs[1].worst == r.worst
+
+
+def _c2_fields(r) -> tuple:
+    return r.passed, r.counts, r.margins, r.worst, r.reasons
+
+
+def test_c2_in_blocks_adds_up_to_c2_in_one_piece(tmp_path):
+    """C2 over any split of the root initial cells into blocks, added up in any order, is C2 in one piece,
+    field by field (what a pool computes: the report is the same wherever each block ran); the cells here
+    are violated (the dip on a centre), split and passing."""
+    import functools
+    import operator
+
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))
+    p = _problem(paths)
+    whole = C.check_c2(p, 1 << 16)
+    assert whole.counts["violated"] and whole.counts["split"] and not whole.passed
+    for count in (2, 3, 7, 10**6):
+        blocks = C.initial_blocks(p, count)
+        assert blocks[0][0] == 0 and blocks[-1][1] == p.s0grid.size
+        assert all(a[1] == b[0] and a[0] < a[1] for a, b in zip(blocks, blocks[1:]))
+        assert len(blocks) == min(count, p.s0grid.size)
+        parts = [C.initial_block(p, a, b, 7001) for a, b in blocks]
+        merged = functools.reduce(operator.add, reversed(parts))
+        assert _c2_fields(C.initial_result(p, merged)) == _c2_fields(whole)
+
+
+def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
+    """C2's estimate over parallel_min_seconds: its blocks run on the local pool (said in the report's
+    meta) and C2's result is the in-process one field by field; below it, C2 stays in this process."""
+    import certifier.run.engine as E
+
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))  # C2 fails: C3 never runs
+    alone = E.run(load(*paths), E.Options(workers=1))
+    assert "c2_workers" not in alone.backend
+    pooled = E.run(load(*paths), E.Options(workers=2, parallel_min_seconds=0.0))
+    assert pooled.backend["c2_workers"] == 2
+    (c2a,), (c2p,) = ([c for c in out.checks if c.name == "C2"] for out in (alone, pooled))
+    assert not c2a.passed and _c2_fields(c2p) == _c2_fields(c2a)
+    assert E.initial_workers(E.Options(workers=2), 0.5) == 1 and E.initial_workers(E.Options(), 5.0) >= 1

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import platform
+import re
 import subprocess
 import sys
 import textwrap
@@ -121,7 +122,7 @@ def test_a_run_tests_the_arithmetic_after_every_stage_that_runs_case_code(tmp_pa
     monkeypatch.setattr(C, "require_ieee", record)
     out = E.run(load(*build_linear(tmp_path, grid=COARSE)), E.Options(workers=1))
     assert out.passed
-    stages = [s for s in seen if not s.startswith("after C3 block [")]
+    stages = [s for s in seen if not s.startswith(("after C3 block [", "after C2 block ["))]
     assert stages == [
         "at the start of the run",
         "after C1",
@@ -199,5 +200,5 @@ def test_a_worker_whose_rounding_changed_stops_the_run(tmp_path):
     loaded = load(*_case_that_sets_rounding(tmp_path, "in the workers"))
     with pytest.raises(Exception, match="rounding is directed") as caught:
         E.run(loaded, E.Options(workers=2, chunk_size=300, parallel_min_seconds=0.0))
-    assert "after C3 block [" in str(caught.value)
+    assert re.match(r"after C[23] block \[", str(caught.value)), caught.value  # C2's blocks too run on the pool
     assert machine._probes() == []  # this process was never touched

@@ -293,3 +293,20 @@ def test_c3_that_outruns_its_estimate_in_process_goes_to_a_pool(tmp_path, monkey
         return doc
 
     assert stable(spilled) == stable(alone)
+
+
+def test_a_run_stopped_in_c2_says_how_to_resume(tmp_path, monkeypatch):
+    """C3's calibration blocks are saved before C2 runs: Ctrl-C in C2 (or in C3) says how many and how to
+    resume (it used to say so only inside C3's loops: a stop in C2 lost the hint)."""
+    import certifier.run.engine as E
+    from certifier.load import load
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt()
+
+    monkeypatch.setattr(E, "initial_step", stop)
+    ckpt = tmp_path / "run.ckpt"
+    paths = build_linear(tmp_path, grid=COARSE)
+    with pytest.raises(KeyboardInterrupt, match=r"blocks are saved in .*run.ckpt; rerun the same command to resume"):
+        E.run(load(*paths), E.Options(workers=1, chunk_size=250, checkpoint=str(ckpt)))
+    assert len(ckpt.read_text().splitlines()) > 1  # the header and the calibration blocks

@@ -1,8 +1,8 @@
-"""Where C3's blocks are computed: in this process, on a local pool of spawned worker processes, or
-on a Dask cluster (``--cluster ADDRESS``).
+"""Where C3's blocks (and a long C2's) are computed: in this process, on a local pool of spawned worker
+processes, or on a Dask cluster (``--cluster ADDRESS``).
 
-``map_blocks`` yields ``(block index, StepResult)`` as blocks complete. Results add up order-free, so
-the report does not depend on where or in which order blocks ran. Every task carries the whole payload
+``map_blocks`` yields ``(block index, result)`` as blocks complete (C3's ``StepResult``, C2's
+``InitialResult``). Results add up order-free, so the report does not depend on where or in which order blocks ran. Every task carries the whole payload
 (model bytes, manifest, the bounds in use, the case file's bytes and sha256, the code fingerprint), so
 any worker can run any block: a worker rebuilds the problem from those bytes, never from paths resolved
 where it runs, and refuses to compute with other nsr code (the fingerprint is checked on every worker
@@ -30,9 +30,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
-from certifier.checks import c3_block
+from certifier.checks import run_task
 from certifier.problem import Problem, build_problem
-from certifier.results import StepResult
+from certifier.results import InitialResult, StepResult
 from certifier.run.checkpoint import code_fingerprint
 
 RETRIES = 2  # fresh pools after a worker died, before giving up
@@ -112,10 +112,10 @@ def problem_for(payload: Payload) -> Problem:
     return _CACHE[payload.key]
 
 
-def _run_block(payload: Payload, args: tuple[int, ...]) -> StepResult:
-    """``(start, stop, chunk)``, or with a fourth item the failing rows to collect (the trainer's rounds)."""
-    start, stop, chunk, *collect = args
-    return c3_block(problem_for(payload), start, stop, chunk, *collect)
+def _run_block(payload: Payload, args: tuple) -> StepResult | InitialResult:
+    """A C3 block ``(start, stop, chunk)``, with a fourth item the failing rows to collect (the trainer's
+    rounds), or a C2 block ``("initial", start, stop, chunk)`` (``certifier.checks.run_task``)."""
+    return run_task(problem_for(payload), args)
 
 
 _POOL: dict = {}
@@ -135,9 +135,9 @@ def _worker_block(args: tuple[int, int, int]) -> StepResult:
     return _run_block(_POOL["payload"], args)
 
 
-def in_process(p: Problem, tasks: dict[int, tuple[int, int, int]]) -> Iterator[tuple[int, StepResult]]:
-    for i, (start, stop, chunk) in tasks.items():
-        yield i, c3_block(p, start, stop, chunk)
+def in_process(p: Problem, tasks: dict[int, tuple]) -> Iterator[tuple[int, StepResult | InitialResult]]:
+    for i, args in tasks.items():
+        yield i, run_task(p, args)
 
 
 def _stop(ex: ProcessPoolExecutor) -> None:

@@ -10,9 +10,11 @@ with order-free operations (``certifier.results``).
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import json
 import math
+import operator
 import os
 import time
 from collections.abc import Callable
@@ -21,7 +23,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from certifier.bounds.lipschitz import Bounds
-from certifier.checks import CheckResult, c3_block, c3_result, check_c0, check_c1, check_c2
+from certifier.checks import (
+    CheckResult,
+    c3_block,
+    c3_result,
+    check_c0,
+    check_c1,
+    check_c2,
+    initial_blocks,
+    initial_result,
+)
 from certifier.cover.grids import t_cover
 from certifier.load import Loaded, with_spec
 from certifier.machine import require_ieee
@@ -218,7 +229,7 @@ def grid_step(
     say: Callable[[str], None] = lambda s: None,
     estimated: float | None = None,
 ) -> StepResult:
-    """C3 over every block not in ``done``; each finished block is recorded in the checkpoint;
+    """C3 over every block not in ``done`` (which receives them); each finished block is recorded in the checkpoint;
     ``backend`` receives where the blocks ran (for the report's meta). Where the estimate chose this
     process by default on a machine with more cores, and C3 runs past ``parallel_min_seconds`` with
     blocks left, the rest go to a pool of every core (the timed blocks missed where the work sits:
@@ -233,7 +244,7 @@ def grid_step(
     else:
         backend.update(backend="local" if workers > 1 else "in-process", workers=workers)
     backend["code_fingerprint"] = payload.fingerprint
-    results = dict(done)
+    results = done  # finished blocks go in here: the caller says how many are saved if the run is stopped
     rate = Rate(len(results))
     if progress:
         progress(len(results), len(blocks), sum(r.cells for r in results.values()))
@@ -259,12 +270,33 @@ def grid_step(
                 spill, workers = False, min(cores, len(tasks))
                 backend.update(backend="local", workers=workers)
                 say(f"C3 takes longer than estimated: the {len(tasks):,} blocks left run on {workers} workers")
-    except (KeyboardInterrupt, Terminated) as exc:
-        raise resumable(exc, ckpt, len(results), len(blocks)) from None
     finally:
         if client is not None:
             client.close()
     return total(results[i] for i in range(len(blocks)))
+
+
+C2_BLOCKS_PER_WORKER = 8  # C2 on a pool: this many blocks per worker (a balance of their uneven halvings)
+
+
+def initial_workers(opts: Options, c2_estimate: float) -> int:
+    """C2's worker count: this process unless C2's estimated serial time reaches ``parallel_min_seconds``
+    (a pool pays), then ``--workers`` or every core; this process with ``--cluster`` (the cluster gets C3)."""
+    if opts.cluster or c2_estimate < opts.parallel_min_seconds:
+        return 1
+    return max(1, opts.workers or os.cpu_count() or 1)
+
+
+def initial_step(loaded: Loaded, p: Problem, opts: Options, workers: int, backend: dict) -> CheckResult:
+    """C2, in this process or on a local pool of ``workers`` over blocks of root initial cells; the results
+    add up order-free (``InitialResult``), so the report is the same wherever each block ran."""
+    blocks = initial_blocks(p, workers * C2_BLOCKS_PER_WORKER) if workers > 1 else []
+    if len(blocks) <= 1:
+        return check_c2(p, opts.chunk_size)
+    tasks = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks)}
+    backend["c2_workers"] = workers
+    results = dict(map_blocks(p, payload_of(loaded, p), tasks, workers))
+    return initial_result(p, functools.reduce(operator.add, (results[i] for i in range(len(blocks)))))
 
 
 def resumable(exc: BaseException, ckpt: Checkpoint | None, saved: int, count: int) -> BaseException:
@@ -386,30 +418,34 @@ def run(
     try:
         if 0 not in done:  # calibrate on a spread of blocks (they count: nothing is computed twice)
             spent: list[float] = []
-            try:
-                for i in calibration_blocks(len(blocks)):
-                    tc = time.perf_counter()
-                    done[i] = c3_block(p, *blocks[i], opts.chunk_size)
-                    if ckpt:
-                        ckpt.record(i, done[i])
-                    spent.append(time.perf_counter() - tc)
-                    if sum(spent) >= opts.parallel_min_seconds:  # a pool pays already: time no more here
-                        break
-            except (KeyboardInterrupt, Terminated) as exc:
-                raise resumable(exc, ckpt, len(done), len(blocks)) from None
+            for i in calibration_blocks(len(blocks)):
+                tc = time.perf_counter()
+                done[i] = c3_block(p, *blocks[i], opts.chunk_size)
+                if ckpt:
+                    ckpt.record(i, done[i])
+                spent.append(time.perf_counter() - tc)
+                if sum(spent) >= opts.parallel_min_seconds:  # a pool pays already: time no more here
+                    break
             first_seconds = max(sum(spent) / len(spent), 1e-6)
         else:
             first_seconds = 0.0
             say(f"resuming from {ckpt.path}: {len(done):,} of {len(blocks):,} blocks already done")
         workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done))
+        c2w = initial_workers(opts, c2_est)
+        est += c2_est / c2w - c2_est
         cost["estimated_seconds"] = round(est, 1)
-        say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
-        c2 = check_c2(p, opts.chunk_size)
+        say(
+            f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s of work on {c2w} worker(s); C3 on {workers} "
+            f"worker(s), {len(blocks):,} blocks)"
+        )
+        c2 = initial_step(loaded, p, opts, c2w, out.backend)
         require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
             return out.stopped(t0)
         merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend, say, est)
+    except (KeyboardInterrupt, Terminated) as exc:  # in C3's calibration, in C2 or in C3: blocks may be saved
+        raise resumable(exc, ckpt, len(done), len(blocks)) from None
     finally:
         if ckpt:
             ckpt.close()
