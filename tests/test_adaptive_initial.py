@@ -268,8 +268,9 @@ def test_c2_in_blocks_adds_up_to_c2_in_one_piece(tmp_path):
 
 
 def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
-    """C2's estimate over parallel_min_seconds: its blocks run on the local pool (said in the report's
-    meta) and C2's result is the in-process one field by field; below it, C2 stays in this process."""
+    """C2's blocks after the first, timed one, would take parallel_min_seconds or more: they run on the local
+    pool (said in the report's meta) and C2's result is the in-process one field by field; below it, C2
+    stays in this process."""
     import certifier.run.engine as E
 
     paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))  # C2 fails: C3 never runs
@@ -279,4 +280,6 @@ def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
     assert pooled.backend["c2_workers"] == 2
     (c2a,), (c2p,) = ([c for c in out.checks if c.name == "C2"] for out in (alone, pooled))
     assert not c2a.passed and _c2_fields(c2p) == _c2_fields(c2a)
-    assert E.initial_workers(E.Options(workers=2), 0.5) == 1 and E.initial_workers(E.Options(), 5.0) >= 1
+    slow = E.run(load(*paths), E.Options(workers=2, parallel_min_seconds=1e9))  # the first block's rate: stays here
+    (c2s,) = (c for c in slow.checks if c.name == "C2")
+    assert "c2_workers" not in slow.backend and _c2_fields(c2s) == _c2_fields(c2a)

@@ -30,6 +30,7 @@ from certifier.checks import (
     check_c0,
     check_c1,
     check_c2,
+    initial_block,
     initial_blocks,
     initial_result,
 )
@@ -38,7 +39,7 @@ from certifier.load import Loaded, with_spec
 from certifier.machine import require_ieee
 from certifier.problem import Problem, block_cells, plan
 from certifier.results import StepResult, total
-from certifier.run.backends import Payload, cluster_info, connect, map_blocks, own_fingerprint
+from certifier.run.backends import Payload, cluster_info, connect, in_process, map_blocks, own_fingerprint
 from certifier.run.checkpoint import Checkpoint
 from certifier.run.crosscheck import crosscheck
 from formats.errors import Terminated
@@ -279,24 +280,28 @@ def grid_step(
 C2_BLOCKS_PER_WORKER = 8  # C2 on a pool: this many blocks per worker (a balance of their uneven halvings)
 
 
-def initial_workers(opts: Options, c2_estimate: float) -> int:
-    """C2's worker count: this process unless C2's estimated serial time reaches ``parallel_min_seconds``
-    (a pool pays), then ``--workers`` or every core; this process with ``--cluster`` (the cluster gets C3)."""
-    if opts.cluster or c2_estimate < opts.parallel_min_seconds:
-        return 1
-    return max(1, opts.workers or os.cpu_count() or 1)
-
-
-def initial_step(loaded: Loaded, p: Problem, opts: Options, workers: int, backend: dict) -> CheckResult:
-    """C2, in this process or on a local pool of ``workers`` over blocks of root initial cells; the results
-    add up order-free (``InitialResult``), so the report is the same wherever each block ran."""
-    blocks = initial_blocks(p, workers * C2_BLOCKS_PER_WORKER) if workers > 1 else []
+def initial_step(
+    loaded: Loaded, p: Problem, opts: Options, backend: dict, say: Callable[[str], None] = lambda s: None
+) -> CheckResult:
+    """C2 in blocks of root initial cells: the first one here, timed; the rest here too unless they would
+    take ``parallel_min_seconds`` or more at that rate, then on a local pool of ``--workers`` (every core by
+    default; this process with ``--cluster``, whose workers get C3). The results add up order-free
+    (``InitialResult``), so the report is the same wherever each block ran."""
+    cores = 1 if opts.cluster else max(1, opts.workers or os.cpu_count() or 1)
+    blocks = initial_blocks(p, cores * C2_BLOCKS_PER_WORKER) if cores > 1 else []
     if len(blocks) <= 1:
         return check_c2(p, opts.chunk_size)
-    tasks = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks)}
-    backend["c2_workers"] = workers
-    results = dict(map_blocks(p, payload_of(loaded, p), tasks, workers))
-    return initial_result(p, functools.reduce(operator.add, (results[i] for i in range(len(blocks)))))
+    t0 = time.perf_counter()
+    parts = {0: initial_block(p, *blocks[0], opts.chunk_size)}
+    rest = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i}
+    if (time.perf_counter() - t0) * len(rest) < opts.parallel_min_seconds:
+        parts.update(in_process(p, rest))
+    else:
+        workers = min(cores, len(rest))
+        backend["c2_workers"] = workers
+        say(f"C2: the {len(rest):,} blocks after the first run on {workers} workers")
+        parts.update(map_blocks(p, payload_of(loaded, p), rest, workers))
+    return initial_result(p, functools.reduce(operator.add, (parts[i] for i in range(len(blocks)))))
 
 
 def resumable(exc: BaseException, ckpt: Checkpoint | None, saved: int, count: int) -> BaseException:
@@ -431,14 +436,9 @@ def run(
             first_seconds = 0.0
             say(f"resuming from {ckpt.path}: {len(done):,} of {len(blocks):,} blocks already done")
         workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done))
-        c2w = initial_workers(opts, c2_est)
-        est += c2_est / c2w - c2_est
         cost["estimated_seconds"] = round(est, 1)
-        say(
-            f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s of work on {c2w} worker(s); C3 on {workers} "
-            f"worker(s), {len(blocks):,} blocks)"
-        )
-        c2 = initial_step(loaded, p, opts, c2w, out.backend)
+        say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
+        c2 = initial_step(loaded, p, opts, out.backend, say)
         require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
