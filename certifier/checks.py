@@ -392,7 +392,7 @@ def initial_block(p: Problem, start: int, stop: int, chunk: int) -> InitialResul
     for s in range(start, stop, cper):
         ids = np.arange(s, min(s + cper, stop), dtype=np.int64)
         visit(0, np.stack(np.unravel_index(ids, tuple(grid.counts)), axis=-1))
-    require_ieee(f"after C2 block [{start}, {stop})")
+    require_ieee(f"after C2 block [{start}, {stop})", blas=False)
     return res
 
 
@@ -580,7 +580,7 @@ def c3_block(p: Problem, start: int, stop: int, chunk: int, collect: int = 0) ->
         out = refine_block(p, start, stop, chunk, collect)
     else:
         out = step_block(p, start, stop, chunk, collect)
-    require_ieee(f"after C3 block [{start}, {stop})")
+    require_ieee(f"after C3 block [{start}, {stop})", blas=False)
     return out
 
 

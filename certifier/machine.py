@@ -10,7 +10,9 @@ by arithmetic whose correct results are known exactly (elementwise in the callin
 matrix product that a threaded BLAS runs on its own threads too), at the start of a run, after C1, before
 onnxruntime's first session (which clears FTZ/DAZ in its thread), after C2 and C3, and after every C3
 block in whichever process computed it; a run whose process fails the test stops with an internal error
-(exit 4), never with a verdict.
+(exit 4), never with a verdict. The matrix product costs about a millisecond, so blocks test their own
+thread only; it runs at the run's stages and where a worker builds its problem (BLAS threads keep the
+mode they were started with, and the product itself starts them where they are started lazily).
 """
 
 from __future__ import annotations
@@ -47,9 +49,10 @@ def _matmul_probe() -> np.ndarray:
 MATMUL_EXPECTED = (1.0, -1.0, 1.0 + 2.0**-52, 2.0**-1054)
 
 
-def _probes() -> list[str]:
+def _probes(blas: bool = True) -> list[str]:
     """What is wrong with this process's float64 arithmetic, as tested by numpy's elementwise loops in
-    this thread and by a matrix product (BLAS, perhaps on threads of its own); empty when nothing is."""
+    this thread and (``blas``) by a matrix product (BLAS, perhaps on threads of its own: about a
+    millisecond); empty when nothing is."""
     n = 64
     wrong = []
     one = np.ones(n)
@@ -63,18 +66,20 @@ def _probes() -> list[str]:
         wrong.append("subnormal results are flushed to zero (FTZ)")
     if not _bits_are(np.full(n, 2.0**-1074) * np.full(n, 2.0**60), 2.0**-1014):
         wrong.append("subnormal operands are read as zero (DAZ)")
-    product = _matmul_probe()
-    if not all(_bits_are(product[i::4], want) for i, want in enumerate(MATMUL_EXPECTED)):
+    product = _matmul_probe() if blas else None
+    if product is not None and not all(_bits_are(product[i::4], want) for i, want in enumerate(MATMUL_EXPECTED)):
         wrong.append(
             "a matrix product (BLAS, on its own threads perhaps) does not round to nearest with gradual underflow"
         )
     return wrong
 
 
-def require_ieee(when: str) -> None:
+def require_ieee(when: str, blas: bool = True) -> None:
     """Raise ``ArithmeticEnvironmentError`` unless this process's float64 arithmetic rounds to nearest
-    with gradual underflow; ``when`` says at which point of the run it was tested."""
-    wrong = _probes()
+    with gradual underflow; ``when`` says at which point of the run it was tested. ``blas=False`` tests
+    this thread only (after every block: BLAS's threads keep the mode they were started with, so they are
+    tested where a process starts computing and at the run's stages)."""
+    wrong = _probes(blas)
     if wrong:
         raise ArithmeticEnvironmentError(
             f"{when}: this process's float64 arithmetic is not what nsr's bounds assume (IEEE round-to-nearest "

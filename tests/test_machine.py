@@ -114,9 +114,10 @@ def test_a_run_tests_the_arithmetic_after_every_stage_that_runs_case_code(tmp_pa
 
     seen: list[str] = []
 
-    def record(when: str) -> None:
+    def record(when: str, blas: bool = True) -> None:
         seen.append(when)
-        machine.require_ieee(when)
+        assert blas == (" block [" not in when)  # the matrix product at the stages, not after each block
+        machine.require_ieee(when, blas)
 
     monkeypatch.setattr(E, "require_ieee", record)
     monkeypatch.setattr(C, "require_ieee", record)
@@ -135,9 +136,25 @@ def test_a_run_tests_the_arithmetic_after_every_stage_that_runs_case_code(tmp_pa
 
 def _case_that_sets_rounding(tmp_path: Path, where: str) -> tuple[Path, Path]:
     """The linear certificate (COARSE) pinned to a case file that sets upward rounding: at load, or in
-    the target's step in every process but this one (the pool's workers)."""
+    the target's step in every process but this one (the pool's workers), from its 51st call on."""
     model, manifest = build_linear(tmp_path, grid=COARSE)
-    if where == "at load":
+    if where == "at load in the workers":
+        body = textwrap.dedent(f"""
+            import os
+
+            if os.getpid() != {os.getpid()}:
+                import ctypes
+                import ctypes.util
+
+                ctypes.CDLL(ctypes.util.find_library("m")).fesetround({FE["upward"]})
+
+            import cases
+
+
+            def make():
+                return cases.load("linear")
+        """)
+    elif where == "at load":
         body = (
             SET_ROUNDING.format(mode=FE["upward"])
             + "\nimport cases\n\n\ndef make():\n    return cases.load('linear')\n"
@@ -152,6 +169,7 @@ def _case_that_sets_rounding(tmp_path: Path, where: str) -> tuple[Path, Path]:
             import cases
 
             PARENT = {os.getpid()}
+            CALLS = [0]
 
 
             def make():
@@ -159,7 +177,8 @@ def _case_that_sets_rounding(tmp_path: Path, where: str) -> tuple[Path, Path]:
                 inner = pair.target.step_fn
 
                 def step(x, u, xp):
-                    if os.getpid() != PARENT:
+                    CALLS[0] += 1
+                    if os.getpid() != PARENT and CALLS[0] > 50:  # in C3's blocks, past building the problem
                         ctypes.CDLL(ctypes.util.find_library("m")).fesetround({FE["upward"]})
                     return inner(x, u, xp)
 
@@ -193,12 +212,18 @@ def test_a_case_that_changes_the_rounding_gets_no_verdict(tmp_path):
 
 @needs_fenv
 @pytest.mark.slow  # a pool of two
-def test_a_worker_whose_rounding_changed_stops_the_run(tmp_path):
+@pytest.mark.parametrize(
+    "where, stage",
+    [("in the workers", r"after C[23] block \["), ("at load in the workers", r"on worker .* pid \d+, the case loaded")],
+)
+def test_a_worker_whose_rounding_changed_stops_the_run(tmp_path, where, stage):
+    """In the pool's workers only: set by the case's dynamics (seen after the block, C2's blocks run on
+    the pool too) or when the case is loaded there (seen when the worker has built its problem)."""
     import certifier.run.engine as E
     from certifier.load import load
 
-    loaded = load(*_case_that_sets_rounding(tmp_path, "in the workers"))
+    loaded = load(*_case_that_sets_rounding(tmp_path, where))
     with pytest.raises(Exception, match="rounding is directed") as caught:
         E.run(loaded, E.Options(workers=2, chunk_size=300, parallel_min_seconds=0.0))
-    assert re.match(r"after C[23] block \[", str(caught.value)), caught.value  # C2's blocks too run on the pool
+    assert re.match(stage, str(caught.value)), caught.value
     assert machine._probes() == []  # this process was never touched

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from certifier.checks import run_task
+from certifier.machine import require_ieee
 from certifier.problem import Problem, build_problem
 from certifier.results import InitialResult, StepResult
 from certifier.run.checkpoint import code_fingerprint
@@ -108,8 +109,10 @@ def problem_for(payload: Payload) -> Problem:
         ref = f"{_shipped_case(payload)}:{attr}"
     pair = cases.load(ref, m.constants or None, expect_sha256=payload.case_sha256)
     _CACHE.clear()  # one problem at a time per worker
-    _CACHE[payload.key] = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.bounds)
-    return _CACHE[payload.key]
+    problem = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.bounds)
+    require_ieee(f"on worker {socket.gethostname()} pid {os.getpid()}, the case loaded")  # its BLAS threads too
+    _CACHE[payload.key] = problem  # only once tested: a worker that failed the test fails every block
+    return problem
 
 
 def _run_block(payload: Payload, args: tuple) -> StepResult | InitialResult:
@@ -128,7 +131,10 @@ def _worker_init(payload: Payload) -> None:
 
     strict_imports()  # this process only checks: no unhashed module is imported, whatever imports it
     _POOL["payload"] = payload
-    problem_for(payload)
+    try:
+        problem_for(payload)
+    except Exception:  # noqa: BLE001 - an initializer's error only breaks the pool ("terminated abruptly"):
+        pass  # the first block builds the problem again, and its error reaches the parent with its message
 
 
 def _worker_block(args: tuple[int, int, int]) -> StepResult:
