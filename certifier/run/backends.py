@@ -2,8 +2,8 @@
 processes, or on a Dask cluster (``--cluster ADDRESS``).
 
 ``map_blocks`` yields ``(block index, result)`` as blocks complete (C3's ``StepResult``, C2's
-``InitialResult``). Results add up order-free, so the report does not depend on where or in which order blocks ran. Every task carries the whole payload
-(model bytes, manifest, the bounds in use, the case file's bytes and sha256, the code fingerprint), so
+``InitialResult``). Results add up order-free, so the report does not depend on where or in which
+order blocks ran. Every task carries the whole payload (model bytes, manifest, the bounds in use, the case file's bytes and sha256, the code fingerprint), so
 any worker can run any block: a worker rebuilds the problem from those bytes, never from paths resolved
 where it runs, and refuses to compute with other nsr code (the fingerprint is checked on every worker
 before any work, and again in each task). A local worker that dies costs only its blocks: they are
@@ -137,7 +137,7 @@ def _worker_init(payload: Payload) -> None:
         pass  # the first block builds the problem again, and its error reaches the parent with its message
 
 
-def _worker_block(args: tuple[int, int, int]) -> StepResult:
+def _worker_block(args: tuple) -> StepResult | InitialResult:
     return _run_block(_POOL["payload"], args)
 
 
