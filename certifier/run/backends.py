@@ -3,9 +3,9 @@ processes, or on a Dask cluster (``--cluster ADDRESS``).
 
 ``map_blocks`` yields ``(block index, result)`` as blocks complete (C3's ``StepResult``, C2's
 ``InitialResult``). Results add up order-free, so the report does not depend on where or in which
-order blocks ran. Every task carries the whole payload (model bytes, manifest, the bounds in use, the case file's bytes and sha256, the code fingerprint), so
-any worker can run any block: a worker rebuilds the problem from those bytes, never from paths resolved
-where it runs, and refuses to compute with other nsr code (the fingerprint is checked on every worker
+order blocks ran. Every task carries the whole payload (model bytes, manifest, the bounds in use, the
+case file's bytes and sha256, the code fingerprint), so any worker can run any block: a worker rebuilds
+the problem from those bytes, never from paths resolved where it runs, and refuses to compute with other nsr code (the fingerprint is checked on every worker
 before any work, and again in each task). A local worker that dies costs only its blocks: they are
 rerun on a fresh pool; Dask reschedules a lost worker's tasks itself, and a cluster that completes
 nothing for ``--cluster-timeout`` seconds is an error, never a hang. On Ctrl-C or SIGTERM every local
