@@ -214,7 +214,7 @@ def test_a_case_that_changes_the_rounding_gets_no_verdict(tmp_path):
 @pytest.mark.slow  # a pool of two
 @pytest.mark.parametrize(
     "where, stage",
-    [("in the workers", r"after C[23] block \["), ("at load in the workers", r"on worker .* pid \d+, the case loaded")],
+    [("in the workers", r"after C[23] block \["), ("at load in the workers", r"worker .* pid \d+: the case loaded")],
 )
 def test_a_worker_whose_rounding_changed_stops_the_run(tmp_path, where, stage):
     """In the pool's workers only: set by the case's dynamics (seen after the block, C2's blocks run on

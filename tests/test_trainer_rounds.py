@@ -178,6 +178,31 @@ def test_a_broken_round_pool_writes_the_best_attempt_and_exits_4(tmp_path, monke
     assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
 
 
+def test_a_round_worker_with_other_code_writes_the_best_attempt_and_exits_4(tmp_path, monkeypatch):
+    """The real failure behind the test above: the round's workers run other nsr code than this process
+    (the payload's fingerprint is not theirs). Their first block says so (a WorkerSetupError, not a broken
+    pool), and the round fails the same way: the best attempt and a checkpoint written, exit 4."""
+    import dataclasses
+
+    from click.testing import CliRunner
+
+    import certifier.run.engine as E
+    from trainer.cli import main
+
+    real = E.payload_of
+    monkeypatch.setattr(E, "payload_of", lambda *a: dataclasses.replace(real(*a), fingerprint="changed-on-disk"))
+    monkeypatch.setattr(T, "POOL_MIN_SECONDS", 0.0)
+    config = tmp_path / "quick.toml"
+    config.write_text("chunk_size = 300\nround_every = 5\nworkers = 2\n")
+    out = tmp_path / "out"
+    args = ["demo", "--out", str(out), "--init", "random", "--config", str(config), "--max-rounds", "3"]
+    args += ["--state-step", "0.05", "--input-step", "0.05", "--initial-step", "0.05"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 4, res.output
+    assert "round failed: the round's worker pool failed" in res.output and "runs other nsr code" in res.output
+    assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
+
+
 def test_with_a_minimum_initial_step_c2_splits_and_the_export_carries_it(tmp_path):
     """Pair A with min_initial_step 0.05 / 8: the in-process C2 splits the initial cells that fail for
     their width (instead of the trainer halving the initial step), the export writes the minimum, and

@@ -654,7 +654,7 @@ class Trainer:
                 yield i, c3_block(p, a, b, cfg.chunk_size, collect=collect)
             return
         from certifier.load import load
-        from certifier.run.backends import local_pool
+        from certifier.run.backends import WorkerSetupError, local_pool
         from certifier.run.engine import payload_of
         from trainer.export import export
 
@@ -667,9 +667,9 @@ class Trainer:
                 for item in local_pool(payload, jobs, workers, deadline=deadline):
                     raise_if_stopped()
                     yield item
-            except BrokenProcessPool as exc:
+            except (BrokenProcessPool, WorkerSetupError) as exc:
                 raise RoundFailed(
-                    f"the round's worker pool failed ({exc}); a worker that could not start printed why above "
+                    f"the round's worker pool failed ({exc}); a worker that could not start says why "
                     "(nsr's code changed on disk since this run started, say)"
                 ) from None
 

@@ -45,6 +45,11 @@ class ClusterError(RuntimeError):
     """The cluster cannot give a trustworthy result (other code on a worker, no progress, unreachable)."""
 
 
+class WorkerSetupError(ClusterError):
+    """A worker could not build the problem (other nsr code, its arithmetic, a case it could not load):
+    raised by its blocks with the reason, whichever pool or cluster it runs in."""
+
+
 @dataclass(frozen=True)
 class Payload:
     """What a worker needs to rebuild the problem: the parent's bytes, never paths resolved elsewhere."""
@@ -92,9 +97,19 @@ def _shipped_case(payload: Payload) -> Path:
 
 
 def problem_for(payload: Payload) -> Problem:
-    """The problem a payload describes, built once per worker (checked against this worker's code)."""
+    """The problem a payload describes, built once per worker (checked against this worker's code and
+    arithmetic); anything that stops it is a ``WorkerSetupError`` with the reason."""
+    try:
+        return _problem_for(payload)
+    except WorkerSetupError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - one type for every worker that cannot start computing
+        raise WorkerSetupError(f"worker {socket.gethostname()} pid {os.getpid()}: {exc}") from exc
+
+
+def _problem_for(payload: Payload) -> Problem:
     if own_fingerprint() != payload.fingerprint:
-        raise ClusterError(f"this worker ({socket.gethostname()}) runs other nsr code than the client")
+        raise WorkerSetupError(f"this worker ({socket.gethostname()}) runs other nsr code than the client")
     if payload.key in _CACHE:
         return _CACHE[payload.key]
     import cases
@@ -110,7 +125,7 @@ def problem_for(payload: Payload) -> Problem:
     pair = cases.load(ref, m.constants or None, expect_sha256=payload.case_sha256)
     _CACHE.clear()  # one problem at a time per worker
     problem = build_problem(m, pair, z, k, payload.Lz, payload.LK, payload.refine, payload.bounds)
-    require_ieee(f"on worker {socket.gethostname()} pid {os.getpid()}, the case loaded")  # its BLAS threads too
+    require_ieee("the case loaded")  # its BLAS threads too (problem_for names the worker)
     _CACHE[payload.key] = problem  # only once tested: a worker that failed the test fails every block
     return problem
 
@@ -133,8 +148,8 @@ def _worker_init(payload: Payload) -> None:
     _POOL["payload"] = payload
     try:
         problem_for(payload)
-    except Exception:  # noqa: BLE001 - an initializer's error only breaks the pool ("terminated abruptly"):
-        pass  # the first block builds the problem again, and its error reaches the parent with its message
+    except WorkerSetupError:  # an initializer's error only breaks the pool ("terminated abruptly"): the
+        pass  # first block builds the problem again, and its error reaches the parent with its message
 
 
 def _worker_block(args: tuple) -> StepResult | InitialResult:

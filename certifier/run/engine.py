@@ -256,9 +256,9 @@ def grid_step(
         while tasks:
             with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
                 for i, res in stream:
-                    results[i] = res
                     if ckpt:
                         ckpt.record(i, res)
+                    results[i] = res  # after the record (the count said on a stop is of saved blocks)
                     line = rate.correction(len(results), len(blocks), estimated)
                     if line:
                         say(line)
@@ -294,8 +294,8 @@ def initial_step(
     t0 = time.perf_counter()
     parts = {0: initial_block(p, *blocks[0], opts.chunk_size)}
     rest = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i}
-    if (time.perf_counter() - t0) * len(rest) < opts.parallel_min_seconds:
-        parts.update(in_process(p, rest))
+    if len(rest) < 2 or (time.perf_counter() - t0) * len(rest) < opts.parallel_min_seconds:
+        parts.update(in_process(p, rest))  # one block left would run here anyway (map_blocks)
     else:
         workers = min(cores, len(rest))
         backend["c2_workers"] = workers
@@ -425,9 +425,10 @@ def run(
             spent: list[float] = []
             for i in calibration_blocks(len(blocks)):
                 tc = time.perf_counter()
-                done[i] = c3_block(p, *blocks[i], opts.chunk_size)
+                res = c3_block(p, *blocks[i], opts.chunk_size)
                 if ckpt:
-                    ckpt.record(i, done[i])
+                    ckpt.record(i, res)
+                done[i] = res  # after the record: a stop in between must not count a block not saved
                 spent.append(time.perf_counter() - tc)
                 if sum(spent) >= opts.parallel_min_seconds:  # a pool pays already: time no more here
                     break
