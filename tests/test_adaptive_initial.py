@@ -276,8 +276,10 @@ def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
     paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))  # C2 fails: C3 never runs
     alone = E.run(load(*paths), E.Options(workers=1))
     assert "c2_workers" not in alone.backend
-    pooled = E.run(load(*paths), E.Options(workers=2, parallel_min_seconds=0.0))
+    said: list[str] = []
+    pooled = E.run(load(*paths), E.Options(workers=2, parallel_min_seconds=0.0), say=said.append)
     assert pooled.backend["c2_workers"] == 2
+    assert any(s.startswith("C2: the ") and "at the first block's rate" in s for s in said), said
     (c2a,), (c2p,) = ([c for c in out.checks if c.name == "C2"] for out in (alone, pooled))
     assert not c2a.passed and _c2_fields(c2p) == _c2_fields(c2a)
     slow = E.run(load(*paths), E.Options(workers=2, parallel_min_seconds=1e9))  # the first block's rate: stays here

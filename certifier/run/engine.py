@@ -294,12 +294,16 @@ def initial_step(
     t0 = time.perf_counter()
     parts = {0: initial_block(p, *blocks[0], opts.chunk_size)}
     rest = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i}
-    if len(rest) < 2 or (time.perf_counter() - t0) * len(rest) < opts.parallel_min_seconds:
+    left = (time.perf_counter() - t0) * len(rest)  # seconds of work at the first block's rate
+    if len(rest) < 2 or left < opts.parallel_min_seconds:
         parts.update(in_process(p, rest))  # one block left would run here anyway (map_blocks)
     else:
         workers = min(cores, len(rest))
         backend["c2_workers"] = workers
-        say(f"C2: the {len(rest):,} blocks after the first run on {workers} workers")
+        say(
+            f"C2: the {len(rest):,} blocks after the first run on {workers} workers (about {left / workers:.0f} s "
+            "at the first block's rate)"
+        )
         parts.update(map_blocks(p, payload_of(loaded, p), rest, workers))
     return initial_result(p, functools.reduce(operator.add, (parts[i] for i in range(len(blocks)))))
 
