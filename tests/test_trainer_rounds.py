@@ -150,32 +150,39 @@ def test_c2_with_a_violated_centre_is_not_refined():
     assert q is p and res is forged and tr.cfg.initial_step == 0.05 and not said
 
 
+def _failed_round(tmp_path, monkeypatch, config: str) -> str:
+    """nsr-train demo with every round's blocks after the first on the pool: it must end in a failed
+    round, exit 4, with the best attempt and a checkpoint written; its output."""
+    from click.testing import CliRunner
+
+    from trainer.cli import main
+
+    monkeypatch.setattr(T, "POOL_MIN_SECONDS", 0.0)
+    (tmp_path / "quick.toml").write_text(config)
+    out = tmp_path / "out"
+    args = ["demo", "--out", str(out), "--init", "random", "--config", str(tmp_path / "quick.toml")]
+    args += ["--max-rounds", "3", "--state-step", "0.05", "--input-step", "0.05", "--initial-step", "0.05"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 4, res.output
+    assert "round failed: the round's worker pool failed" in res.output
+    assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
+    return res.output
+
+
 def test_a_broken_round_pool_writes_the_best_attempt_and_exits_4(tmp_path, monkeypatch):
     """A round whose worker pool breaks (a worker that cannot start: nsr's code changed on disk during
     the run, say) is not a crash with nothing written: the best attempt and a checkpoint are written,
     the line says what failed, and the exit code is 4 (internal error)."""
     from concurrent.futures.process import BrokenProcessPool
 
-    from click.testing import CliRunner
-
     import certifier.run.backends as B
-    from trainer.cli import main
 
     def broken(*a, **k):
         raise BrokenProcessPool("A child process terminated abruptly")
         yield  # a generator, as local_pool is
 
     monkeypatch.setattr(B, "local_pool", broken)
-    monkeypatch.setattr(T, "POOL_MIN_SECONDS", 0.0)
-    config = tmp_path / "quick.toml"
-    config.write_text("chunk_size = 300\nround_every = 5\n")
-    out = tmp_path / "out"
-    args = ["demo", "--out", str(out), "--init", "random", "--config", str(config), "--max-rounds", "3"]
-    args += ["--state-step", "0.05", "--input-step", "0.05", "--initial-step", "0.05"]
-    res = CliRunner().invoke(main, args)
-    assert res.exit_code == 4, res.output
-    assert "round failed: the round's worker pool failed" in res.output
-    assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
+    _failed_round(tmp_path, monkeypatch, "chunk_size = 300\nround_every = 5\n")
 
 
 def test_a_round_worker_with_other_code_writes_the_best_attempt_and_exits_4(tmp_path, monkeypatch):
@@ -184,23 +191,12 @@ def test_a_round_worker_with_other_code_writes_the_best_attempt_and_exits_4(tmp_
     pool), and the round fails the same way: the best attempt and a checkpoint written, exit 4."""
     import dataclasses
 
-    from click.testing import CliRunner
-
     import certifier.run.engine as E
-    from trainer.cli import main
 
     real = E.payload_of
     monkeypatch.setattr(E, "payload_of", lambda *a: dataclasses.replace(real(*a), fingerprint="changed-on-disk"))
-    monkeypatch.setattr(T, "POOL_MIN_SECONDS", 0.0)
-    config = tmp_path / "quick.toml"
-    config.write_text("chunk_size = 300\nround_every = 5\nworkers = 2\n")
-    out = tmp_path / "out"
-    args = ["demo", "--out", str(out), "--init", "random", "--config", str(config), "--max-rounds", "3"]
-    args += ["--state-step", "0.05", "--input-step", "0.05", "--initial-step", "0.05"]
-    res = CliRunner().invoke(main, args)
-    assert res.exit_code == 4, res.output
-    assert "round failed: the round's worker pool failed" in res.output and "runs other nsr code" in res.output
-    assert (out / "manifest.json").is_file() and (out / "checkpoint.pt").is_file()
+    output = _failed_round(tmp_path, monkeypatch, "chunk_size = 300\nround_every = 5\nworkers = 2\n")
+    assert "runs other nsr code" in output
 
 
 def test_with_a_minimum_initial_step_c2_splits_and_the_export_carries_it(tmp_path):
