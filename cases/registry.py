@@ -193,7 +193,12 @@ def case_file(ref: str, base: Path | None = None) -> Path:
         path = Path(target)
         if base is not None and not path.is_absolute():
             path = base / path
-        if not path.is_file():
+        try:
+            found = path.is_file()
+        except OSError as exc:  # a name too long, say: the name is bad input, not an internal error
+            name = str(path) if len(str(path)) <= 80 else str(path)[:77] + "..."
+            raise CaseError(f"case '{ref[:80]}': cannot look up {name} ({exc.strerror})") from None
+        if not found:
             where = (
                 f" (relative to the manifest's folder {base})"
                 if base is not None and not Path(target).is_absolute()

@@ -472,6 +472,8 @@ def read_manifest(path: str | Path) -> Manifest:
         obj = json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:
         raise FormatError(path.name, None, f"is not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except RecursionError:
+        raise FormatError(path.name, None, "nests its JSON too deeply to be a manifest") from None
     except _DuplicateKey as exc:
         raise FormatError(
             path.name, None, f"names the key {exc.args[0]!r} twice in one object (which one counts is ambiguous)"

@@ -4,7 +4,9 @@
   degenerate but valid box, certified like any other (the filtered cover always took it);
 * a Gemm of width 0 in z or K (C0 took the max of an empty array): refused by the model reader;
 * a projection-cover block holding no cell (random awkward grids): handled, and no cell is lost;
-* a node name with a newline (a second stderr line reading "verdict: PASS"): shown as \\x0a.
+* a node name with a newline (a second stderr line reading "verdict: PASS"): shown as \\x0a;
+* a manifest nested 100,000 deep (json's RecursionError) and a case path too long for the file system
+  (OSError from the lookup): bad input naming the file or the case, not internal errors (helper-19).
 """
 
 from __future__ import annotations
@@ -241,3 +243,19 @@ def test_an_exception_message_with_a_newline_is_one_line(tmp_path):
     )
     res = CliRunner().invoke(audit, [f"{case}:make", "--samples", "100"])
     assert res.exit_code == 4 and "RuntimeError: boom\\x0averdict: PASS" in one_line(res)
+
+
+def test_a_manifest_nested_too_deeply_is_bad_input(tmp_path):
+    model, manifest = build_linear(tmp_path)
+    manifest.write_text("[" * 100_000 + "]" * 100_000)
+    res = CliRunner().invoke(main, [str(model), str(manifest), "--workers", "1"])
+    assert res.exit_code == 3 and "manifest.json: nests its JSON too deeply" in one_line(res), res.output
+
+
+def test_a_case_path_too_long_for_the_file_system_is_bad_input(tmp_path):
+    model, manifest = build_linear(tmp_path)
+    man = json.loads(manifest.read_text())
+    man["pair"]["case"] = "a" * 5000 + ".py"
+    manifest.write_text(json.dumps(man))
+    res = CliRunner().invoke(main, [str(model), str(manifest), "--workers", "1"])
+    assert res.exit_code == 3 and "cannot look up" in one_line(res), res.output
