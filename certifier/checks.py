@@ -612,7 +612,9 @@ def c3_result(merged: StepResult, refine: Refinement | None = None) -> CheckResu
             "smallest_leaf_half_widths": refine.half_widths(levels[None, :])[0].tolist(),
             "bounds": refine.bounds,
             "closed_loop": (
-                None if refine.bounds != "closed-loop" else (refine.closed_loop_note or "used where the others fail")
+                None
+                if refine.bounds != "closed-loop"
+                else (refine.closed_loop_note or "used where the Lipschitz bound fails")
             ),
             **tree,
         }

@@ -138,3 +138,31 @@ def test_a_level_that_lies_is_believed_where_it_is_asked(tmp_path, monkeypatch):
     real = L.levels_of
     monkeypatch.setattr(L, "levels_of", lambda ref: (*real(ref), Liar()))
     assert run(load(*paths), Options(workers=1)).passed
+
+
+def test_the_closed_loop_runs_first_and_the_cheaper_levels_only_on_what_it_leaves_open(tmp_path, monkeypatch):
+    """The margins levels are asked before kappa and z (issue 19 item 2, "the order that decides"): no
+    row the closed loop passed reaches the interval or linear level, and the closed loop is asked about
+    rows those levels never saw (with the old order every row it was asked about had been through them)."""
+    paths = build_linear(tmp_path, grid=GRID)
+    seen = {"closed": [], "cheap": []}
+    ids = lambda r, rows: [tuple(v) for v in np.c_[r.cx[rows], r.hx[rows]].round(12)]  # noqa: E731
+    real_margins, real_kappa = L.ClosedLoop.margins, L.Interval.kappa
+
+    def margins(self, r, rows):
+        got = real_margins(self, r, rows)
+        cb, cc, cd, _ = got
+        passed = (cb >= 0) & (cc >= 0) & (cd > 0)
+        seen["closed"] += ids(r, rows[passed])
+        return got
+
+    def kappa(self, r, rows):
+        seen["cheap"] += ids(r, rows)
+        return real_kappa(self, r, rows)
+
+    monkeypatch.setattr(L.ClosedLoop, "margins", margins)
+    monkeypatch.setattr(L.Interval, "kappa", kappa)
+    report = run(load(*paths), Options(workers=1)).checks[-1]
+    assert report.passed
+    assert seen["closed"] and seen["cheap"]  # both were asked
+    assert not set(seen["closed"]) & set(seen["cheap"])

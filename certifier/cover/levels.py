@@ -3,12 +3,18 @@ the order ``levels_of`` gives (data, not code paths of the adaptive check in ``c
 
 The Lipschitz level is where every row starts (``Rows``: the margins (b), (c), (d) with kappa from K's
 Lipschitz bound). A row that still fails goes on to the next level, unless its centre is a genuine
-counterexample. Each further level bounds what it can:
+counterexample. Each further level bounds what it can, asked in this order (``escalate``):
 
+- ``margins``: all three margins from the closed loop's successor forms (``certifier.bounds.successors``);
+  first, because in every adaptive run measured it decided every row that any level decided (the
+  others then run only on what it leaves open, docs/reproduction.md section 9);
 - ``kappa``: K's range over the leaf's box (a tighter kappa in every successor radius of the Lipschitz
   form): the interval level by IBP, the linear level by the linear relaxation;
-- ``z_lower``: a lower bound of z over the successor box, check (d): IBP, then the linear relaxation;
-- ``margins``: all three margins from the closed loop's successor forms (``certifier.bounds.successors``).
+- ``z_lower``: a lower bound of z over the successor box, check (d): IBP, then the linear relaxation.
+
+Every bound is of the same exact quantity over a set holding the leaf, so the pass set and the margins
+of the rows left failing are the same in any order; only the margins of rows that pass, and the wins,
+depend on it.
 
 A level without a bound returns None for it; ``candidates`` narrows the rows a level may help. A bound
 replaces the row's margin only where tighter, so adding a level never loses a pass. What levels share is
@@ -100,6 +106,7 @@ class Rows:
     mb: np.ndarray = field(init=False)
     mc: np.ndarray = field(init=False)
     md: np.ndarray = field(init=False)
+    joint: np.ndarray = field(init=False)
     k_box: BoxBounds = field(init=False)
 
     def __post_init__(self) -> None:
@@ -109,10 +116,16 @@ class Rows:
         self.kappa = M.leaf_kappa_lipschitz(self.p, self.rx, self.rxh, self.ru)
         self.kwin = np.zeros(len(self.kappa), np.int8)
         self.mb, self.mc, self.md, _, _, _ = self.lip.margins(self.rx, self.rxh, self.ru, self.kappa)
+        self.joint = np.full((3, len(self.kappa)), np.nan)  # (b), (c), (d) of the margins levels
         self.k_box = BoxBounds(self.p.k, *widen(self.c, self.hw))
 
     def passing(self) -> np.ndarray:
-        return (self.mb >= 0) & (self.mc >= 0) & (self.md > 0)
+        j = self.joint
+        return (np.fmax(self.mb, j[0]) >= 0) & (np.fmax(self.mc, j[1]) >= 0) & (np.fmax(self.md, j[2]) > 0)
+
+    def merge(self) -> None:
+        """The margins levels' margins merged into ``mb``, ``mc``, ``md`` (fmax: nan where neither has one)."""
+        self.mb, self.mc, self.md = (np.fmax(m, j) for m, j in zip((self.mb, self.mc, self.md), self.joint))
 
     def remargin(self, rows: np.ndarray) -> None:
         """The Lipschitz form's margins on ``rows`` again, with their kappa now."""
@@ -225,12 +238,27 @@ def _asked(levels: tuple[Level, ...], bound: str, r: Rows, open_):
 
 
 def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> None:
-    """Every level in order on the rows still failing: kappa first (the Lipschitz form's margins redone
-    with a tighter kappa), then (d)'s lower bound of z over the successor box, then the levels that bound
-    all three margins. Counts into ``tree`` (``TreeStats``: the wins, the audit); rows whose case code
-    the closed loop's audit found outside its forms are marked in ``distrust``."""
-    wins = tree.wins
+    """Every level in order on the rows still failing, the levels that bound all three margins first
+    (the closed loop: in every adaptive run measured it decided every row that any level decided, so
+    the cheaper levels run only on the rows it leaves open, docs/reproduction.md section 9), then kappa
+    (the Lipschitz form's margins redone with a tighter kappa), then (d)'s lower bound of z over the
+    successor box. The first phase's margins are kept apart and merged at the end, so a row left open
+    gets the same margins in either order; a row it decides keeps the Lipschitz form's with K's
+    Lipschitz kappa. Counts into ``tree`` (``TreeStats``: the wins, the audit); rows whose case code the
+    closed loop's audit found outside its forms are marked in ``distrust``."""
+    wins, cl = tree.wins, r.joint
     open_ = lambda: np.nonzero(~r.passing() & ~r.settled)[0]  # noqa: E731
+    decided = []  # (level, rows, its passes of (b), (c), (d)): counted once the other levels have run
+    for lv, rows in _asked(levels, "margins", r, open_):
+        got = lv.margins(r, rows)
+        if got is None:
+            continue
+        cb, cc, cd, audit = got
+        tree.note_audit(audit)
+        distrust[rows[audit.miss]] = True
+        decided.append((lv, rows, (cb >= 0, cc >= 0, cd > 0)))
+        for i, new in enumerate((cb, cc, cd)):
+            cl[i, rows] = np.fmax(cl[i, rows], new)
     for lv, rows in _asked(levels, "kappa", r, open_):
         kap = lv.kappa(r, rows)
         if kap is None:
@@ -243,8 +271,11 @@ def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> 
         r.remargin(rows[better])
     for code, name in enumerate(KAPPA_LEVELS):
         wins.kappa.add(name, int((r.kwin == code).sum()))
-    hope = np.nonzero(~(r.md > 0) & ~r.settled & r.lip.finite_d)[0]
+    wins.b.add("lipschitz", int((r.mb >= 0).sum()))
+    wins.c.add("lipschitz", int((r.mc >= 0).sum()))
     wins.d.add("lipschitz", int((r.md > 0).sum()))
+    hope = open_()
+    hope = hope[~(r.md[hope] > 0) & r.lip.finite_d[hope]]
     if len(hope):
         z = r.successor_box(hope)  # z's bounds over the successor boxes, shared by the levels
         dl = M.delta(r.p)
@@ -259,18 +290,11 @@ def escalate(r: Rows, levels: tuple[Level, ...], tree, distrust: np.ndarray) -> 
             wins.d.add(lv.name, int((new > 0).sum()))
             r.md[hope[at]] = new
     r.md = np.where(r.lip.finite_d, r.md, np.nan)
-    wins.b.add("lipschitz", int((r.mb >= 0).sum()))
-    wins.c.add("lipschitz", int((r.mc >= 0).sum()))
-    for lv, rows in _asked(levels, "margins", r, open_):
-        got = lv.margins(r, rows)
-        if got is None:
-            continue
-        cb, cc, cd, audit = got
-        tree.note_audit(audit)
-        distrust[rows[audit.miss]] = True
-        for w, m, new, strict in ((wins.b, r.mb, cb, False), (wins.c, r.mc, cc, False), (wins.d, r.md, cd, True)):
-            old_pass = (m[rows] > 0) if strict else (m[rows] >= 0)
-            merged = np.fmax(m[rows], new)
-            new_pass = (merged > 0) if strict else (merged >= 0)
-            w.add(lv.name, int((new_pass & ~old_pass).sum()))
-            m[rows] = merged
+    # A margin the Lipschitz form left failing (with the kappa and z levels, on the rows they ran on) is
+    # won by the first margins level that passes it: each margin of each row is won once, by one level.
+    claimed = [r.mb >= 0, r.mc >= 0, r.md > 0]
+    for lv, rows, passes in decided:
+        for w, got, ok in zip((wins.b, wins.c, wins.d), claimed, passes):
+            w.add(lv.name, int((ok & ~got[rows]).sum()))
+            got[rows] |= ok
+    r.merge()
