@@ -105,6 +105,28 @@ def test_unsupported_code_is_refused_not_guessed():
         f / f
     with pytest.raises(Unsupported):
         float(f[0, 0])
+    for compare in (lambda a: a == 0, lambda a: a != a, lambda a: a < 1, lambda a: 0 >= a):
+        with pytest.raises(Unsupported):  # not an identity test the case could branch on
+            compare(f[:, 0])
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1, -2])
+def test_stack_and_concatenate_read_axes_as_numpy_does(axis):
+    """Negative axes count from the end of the values' shape, never into the generators: on (N, 2)
+    forms, concatenate(axis=-1) joins columns as numpy does (it once joined rows)."""
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(3, 2)), rng.normal(size=(3, 2))
+    fa, fb = Form.box(a, np.full((3, 2), 0.1)), Form.box(b, np.full((3, 2), 0.1))
+    for ours, theirs in ((affine.concatenate, np.concatenate), (affine.stack, np.stack)):
+        got, want = ours([fa, fb], axis=axis), theirs([a, b], axis=axis)
+        assert got.shape == want.shape and np.array_equal(got.c, want)
+        assert got.g.shape == (*want.shape, fa.k) and got.e.shape == want.shape
+    for bad in (2, -3):
+        with pytest.raises(Unsupported):
+            affine.concatenate([fa, fb], axis=bad)
+    for bad in (3, -4):
+        with pytest.raises(Unsupported):
+            affine.stack([fa, fb], axis=bad)
 
 
 def test_sqrt_of_a_range_reaching_zero_is_not_a_bound():

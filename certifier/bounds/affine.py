@@ -119,6 +119,14 @@ class Form:
     def __float__(self) -> float:
         raise Unsupported("a case converted a value to float")
 
+    def _compared(self, other) -> bool:
+        raise Unsupported("a case compared a value (==, <, ... of an affine form)")
+
+    # Comparing forms has no meaning here: without these, == and != would compare identities and give a
+    # bool the case could branch on silently (numpy's arrays raise on that only when N > 1).
+    __eq__ = __ne__ = __lt__ = __le__ = __gt__ = __ge__ = _compared
+    __hash__ = object.__hash__
+
     def __array__(self, *args, **kwargs):
         raise Unsupported("a case converted an affine form to a numpy array")
 
@@ -347,15 +355,17 @@ def _forms(items) -> list[Form]:
 
 
 def _axis(axis: int, ndim: int) -> int:
+    """``axis`` of an array of ``ndim`` dimensions as numpy reads it (negative from the end); a form's
+    generator axis (its last) is never one of them."""
     ax = axis if axis >= 0 else ndim + axis
-    if not 0 <= ax <= ndim:
+    if not 0 <= ax < ndim:
         raise Unsupported(f"axis {axis}")
     return ax
 
 
 def stack(items, axis: int = 0) -> Form:
     fs = _forms(items)
-    ax = _axis(axis, fs[0].ndim + 1)
+    ax = _axis(axis, fs[0].ndim + 1)  # an axis of the result
     return Form(
         np.stack([f.c for f in fs], axis=ax), np.stack([f.g for f in fs], axis=ax), np.stack([f.e for f in fs], axis=ax)
     )
@@ -363,7 +373,7 @@ def stack(items, axis: int = 0) -> Form:
 
 def concatenate(items, axis: int = 0) -> Form:
     fs = _forms(items)
-    ax = _axis(axis, fs[0].ndim - 1)
+    ax = _axis(axis, fs[0].ndim)
     return Form(
         np.concatenate([f.c for f in fs], axis=ax),
         np.concatenate([f.g for f in fs], axis=ax),
