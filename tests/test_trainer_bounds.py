@@ -146,3 +146,21 @@ def test_on_the_uniform_grid_there_are_no_box_losses():
     assert tr.problem.refine is None and tr.box_bound == "off"
     L = tr.box_losses(tr._t(_mid(tr)), tr._t(np.full((1, _mid(tr).shape[1]), 0.01)))
     assert all(float(v) == 0.0 for v in L.values())
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1, -2])
+def test_the_trainers_forms_read_axes_and_refuse_comparisons_as_the_certifiers(axis):
+    """The trainer's torch forms follow certifier.bounds.affine.Form: concatenate and stack read axes as
+    torch does (negative from the end of the values), and comparing a form raises instead of giving a
+    bool the case could branch on."""
+    from certifier.bounds.affine import Unsupported
+    from trainer.bounds import TForm, txp
+
+    a, b = torch.randn(3, 2, dtype=torch.float64), torch.randn(3, 2, dtype=torch.float64)
+    fa, fb = TForm.box(a, torch.full((3, 2), 0.1)), TForm.box(b, torch.full((3, 2), 0.1))
+    for ours, theirs in ((txp.concatenate, torch.cat), (txp.stack, torch.stack)):
+        got, want = ours([fa, fb], axis=axis), theirs([a, b], dim=axis)
+        assert got.c.shape == want.shape and torch.equal(got.c, want)
+    for compare in (lambda f: f == 0, lambda f: f != f, lambda f: f < 1, lambda f: 0 >= f):
+        with pytest.raises(Unsupported):
+            compare(fa[:, 0])

@@ -75,6 +75,12 @@ class TForm:
     def __float__(self) -> float:
         raise Unsupported("a case converted a value to float")
 
+    def _compared(self, other) -> bool:
+        raise Unsupported("a case compared a value (==, <, ... of an affine form)")
+
+    __eq__ = __ne__ = __lt__ = __le__ = __gt__ = __ge__ = _compared  # as certifier.bounds.affine.Form
+    __hash__ = object.__hash__
+
     def _like(self, v) -> TForm:
         if isinstance(v, TForm):
             if v.k != self.k:
@@ -235,7 +241,7 @@ def stack(items, axis: int = 0) -> TForm:
 
 def concatenate(items, axis: int = 0) -> TForm:
     fs = _forms(items)
-    ax = _axis(axis, fs[0].ndim - 1)
+    ax = _axis(axis, fs[0].ndim)
     return TForm(*(torch.cat([getattr(f, a) for f in fs], dim=ax) for a in ("c", "g", "e")))
 
 
