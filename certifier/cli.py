@@ -177,7 +177,8 @@ DEFAULTS = Options()  # the CLI's defaults are the engine's
     "--cluster",
     default=None,
     metavar="ADDRESS",
-    help="Run C3 on a Dask cluster: tcp://HOST:8786, tls://..., or a scheduler file (docs/cluster.md). "
+    help="Run C3 (and a long C2) on a Dask cluster: tcp://HOST:8786, tls://..., or a scheduler file "
+    "(docs/cluster.md). "
     "Default: this machine's cores.",
 )
 @click.option(

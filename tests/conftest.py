@@ -32,6 +32,19 @@ def build_linear(tmp_path, **bugs):
     return build(tmp_path, **bugs)
 
 
+def tent_z(b: float, w: float = 1e-3, a: float = 1.5):
+    """For the linear pair: z = 0.7 - |x_hat-ish face| - a tent(x_hat; b, w), below 0 for every witness on
+    (b - w, b + w): a claim 1 (C2) false inside an initial cell, away from its grid points."""
+    import numpy as np
+
+    from formats.network import mlp
+
+    W1 = np.array([[0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
+    b1 = np.array([0, 0, -b + w, -b, -b - w])
+    W2 = np.array([[-1.0, -1.0, -a / w, 2 * a / w, -a / w]])
+    return mlp([(W1, b1), (W2, np.array([0.7]))], ("x", "x_hat"))
+
+
 def write_model(folder: Path, data: bytes, manifest_from: Path | None = None) -> bytes:
     """A planted model: ``data`` as folder/model.onnx, and folder/manifest.json (read from
     ``manifest_from``, else from the folder) re-pinned to its sha256, so only the model differs."""

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import tent_z
 
 import cases
 import certifier.checks as C
@@ -69,20 +70,12 @@ def test_initial_cells_failing_for_their_width_pass_when_they_may_split(tmp_path
     assert _c2(paths, refine=False).passed is False
 
 
-def _tent_z(b: float, w: float = 1e-3, a: float = 1.5):
-    """z = 0.7 - |x_hat-ish face| - a tent(x_hat; b, w): below 0 for every witness on (b - w, b + w)."""
-    W1 = np.array([[0, 1.0, 0], [0, -1.0, 0], [0, 0, 1.0], [0, 0, 1.0], [0, 0, 1.0]])
-    b1 = np.array([0, 0, -b + w, -b, -b - w])
-    W2 = np.array([[-1.0, -1.0, -a / w, 2 * a / w, -a / w]])
-    return mlp([(W1, b1), (W2, np.array([0.7]))], ("x", "x_hat"))
-
-
 @pytest.mark.parametrize("b", [-0.5 + 0.02 * 7 + 0.004, 0.1234567, -0.0003])
 def test_a_claim_false_inside_an_initial_cell_fails_however_finely_it_is_split(tmp_path, b):
     """z dips below 0 for every witness on a 2e-3 interval around b, inside an initial cell and away from
     its grid points: claim 1 is false. Split down to 1/16 of the step, the children still tile their
     parent, so the child holding the dip fails (violated when its centre is in the dip)."""
-    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(b))
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=tent_z(b))
     c2 = _c2(paths)
     assert c2.passed is False and c2.counts["failed"] >= 1 and c2.counts["max_halvings"] == 4
     worst = c2.worst["initial"]
@@ -95,7 +88,7 @@ def test_children_that_do_not_tile_their_parent_are_caught(tmp_path, monkeypatch
     low half of each parent): the dip at the upper part of a cell is never looked at and C2 passes. The
     test above exists to catch exactly this."""
     b = -0.5 + 0.02 * 7 + 0.015  # in the upper half of the 8th cell
-    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(b))
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=tent_z(b))
     assert _c2(paths).passed is False
     real = AxisGrid.finer
     monkeypatch.setattr(
@@ -107,7 +100,7 @@ def test_children_that_do_not_tile_their_parent_are_caught(tmp_path, monkeypatch
 def test_violated_cells_are_never_split_and_counts_do_not_depend_on_the_chunk(tmp_path):
     """A cell whose centre no witness relates is a counterexample: it is final at level 0. Every count
     and margin is the same for any chunk size."""
-    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.01))  # the dip on a centre
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=tent_z(-0.5 + 0.02 * 7 + 0.01))  # the dip on a centre
     p = _problem(paths)
     assert p.c2_levels == 4
     results = [C.check_c2(p, chunk) for chunk in (3000, 7001, 1 << 16)]
@@ -253,7 +246,7 @@ def test_c2_in_blocks_adds_up_to_c2_in_one_piece(tmp_path):
     import functools
     import operator
 
-    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=tent_z(-0.5 + 0.02 * 7 + 0.004))
     p = _problem(paths)
     whole = C.check_c2(p, 1 << 16)
     assert whole.counts["violated"] and whole.counts["split"] and not whole.passed
@@ -273,7 +266,7 @@ def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
     stays in this process."""
     import certifier.run.engine as E
 
-    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=_tent_z(-0.5 + 0.02 * 7 + 0.004))  # C2 fails: C3 never runs
+    paths = _linear(tmp_path, 0.02, 0.02 / 16, z=tent_z(-0.5 + 0.02 * 7 + 0.004))  # C2 fails: C3 never runs
     alone = E.run(load(*paths), E.Options(workers=1))
     assert "c2_workers" not in alone.backend
     said: list[str] = []

@@ -130,6 +130,55 @@ def test_a_killed_worker_does_not_change_the_report(tmp_path, cluster):
     assert {k: v for k, v in remote.items() if k != "meta"} == {k: v for k, v in local.items() if k != "meta"}
 
 
+def _blocks_run_on(client) -> int:
+    """How many nsr blocks the cluster's scheduler saw finish (``_run_block``'s tasks: Dask drops the
+    leading underscore from a task's prefix)."""
+    counts = client.run_on_scheduler(
+        lambda dask_scheduler: {k: dict(v.state_counts) for k, v in dask_scheduler.task_prefixes.items()}
+    )
+    return counts.get("run_block", {}).get("memory", 0)
+
+
+def test_a_long_c2_runs_on_the_cluster_with_the_local_result(tmp_path, cluster):
+    """With --cluster, C2's blocks after the first, timed one go to the cluster's workers once they would
+    take parallel_min_seconds (they all ran in the client before): the scheduler sees them finish, the
+    meta says so, and C2's result is the in-process one field by field (here it fails, with violated and
+    split cells, so C3 never runs)."""
+    from conftest import tent_z
+
+    import cases
+    from cases.linear import reference_networks
+    from certifier.load import load
+    from certifier.run.engine import C2_BLOCKS_PER_WORKER, Options, run
+    from formats.certificate import write_certificate
+    from formats.manifest import Grid
+
+    grid = Grid(0.04, 0.04, 0.02, witness_step=0.02, min_initial_step=0.02 / 16)
+    paths = write_certificate(
+        tmp_path, cases.load("linear"), tent_z(-0.5 + 0.02 * 7 + 0.004), reference_networks()[1], epsilon=0.1, grid=grid
+    )
+    alone = run(load(*paths), Options(workers=1))
+    with distributed.Client(cluster.scheduler_address, set_as_default=False) as client:
+        before = _blocks_run_on(client)
+        said: list[str] = []
+        remote = run(
+            load(*paths), Options(cluster=cluster.scheduler_address, parallel_min_seconds=0.0), say=said.append
+        )
+        ran = _blocks_run_on(client) - before
+    assert remote.backend["c2_backend"] == "dask" and remote.backend["c2_workers"] == 2
+    assert any(s.startswith("C2: the ") and "the cluster's 2 workers" in s for s in said), said
+    assert ran == 2 * C2_BLOCKS_PER_WORKER - 1, (ran, said)  # C2's blocks after the first (C3 never ran)
+    (c2a,), (c2r,) = ([c for c in out.checks if c.name == "C2"] for out in (alone, remote))
+    assert not c2a.passed and c2a.counts["violated"] and c2a.counts["split"]
+    assert (c2r.passed, c2r.counts, c2r.margins, c2r.worst, c2r.reasons) == (
+        c2a.passed,
+        c2a.counts,
+        c2a.margins,
+        c2a.worst,
+        c2a.reasons,
+    )
+
+
 def test_a_cluster_that_finishes_nothing_times_out_with_exit_4(tmp_path):
     model, manifest = build_linear(tmp_path)
     with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0", silence_logs=40) as empty:

@@ -277,6 +277,30 @@ def cluster_info(client, fingerprint: str) -> dict:
     return {"workers": len(prints)}
 
 
+@dataclass(frozen=True)
+class Cluster:
+    """A Dask client whose workers all run this client's code (checked once, before any work), shared by
+    C2 and C3 (``--cluster``)."""
+
+    client: object
+    address: str
+    workers: int
+
+    def close(self) -> None:
+        self.client.close()
+
+
+def open_cluster(address: str, timeout: float, fingerprint: str) -> Cluster:
+    """Connected to ``address`` and every worker's code checked against ``fingerprint`` (``cluster_info``)."""
+    client = connect(address, timeout)
+    try:
+        info = cluster_info(client, fingerprint)
+    except BaseException:
+        client.close()
+        raise
+    return Cluster(client, address, info["workers"])
+
+
 def dask_cluster(
     client, payload: Payload, tasks: dict[int, tuple[int, int, int]], timeout: float
 ) -> Iterator[tuple[int, StepResult]]:

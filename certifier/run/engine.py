@@ -39,7 +39,7 @@ from certifier.load import Loaded, with_spec
 from certifier.machine import require_ieee
 from certifier.problem import Problem, block_cells, plan
 from certifier.results import StepResult, total
-from certifier.run.backends import Payload, cluster_info, connect, in_process, map_blocks, own_fingerprint
+from certifier.run.backends import Cluster, Payload, in_process, map_blocks, open_cluster, own_fingerprint
 from certifier.run.checkpoint import Checkpoint
 from certifier.run.crosscheck import crosscheck
 from formats.errors import Terminated
@@ -229,6 +229,7 @@ def grid_step(
     backend: dict,
     say: Callable[[str], None] = lambda s: None,
     estimated: float | None = None,
+    cluster: Cluster | None = None,
 ) -> StepResult:
     """C3 over every block not in ``done`` (which receives them); each finished block is recorded in the checkpoint;
     ``backend`` receives where the blocks ran (for the report's meta). Where the estimate chose this
@@ -238,10 +239,9 @@ def grid_step(
     is the same wherever each block ran."""
     tasks = {i: (a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i not in done}
     payload = payload_of(loaded, p)
-    client = None
-    if opts.cluster and tasks:
-        client = connect(opts.cluster, opts.cluster_timeout)
-        backend.update(backend="dask", address=opts.cluster, **cluster_info(client, payload.fingerprint))
+    client = cluster.client if cluster is not None and tasks else None
+    if client is not None:
+        backend.update(backend="dask", address=cluster.address, workers=cluster.workers)
     else:
         backend.update(backend="local" if workers > 1 else "in-process", workers=workers)
     backend["code_fingerprint"] = payload.fingerprint
@@ -252,28 +252,24 @@ def grid_step(
     cores = os.cpu_count() or 1
     spill = client is None and workers == 1 and not opts.workers and cores > 1 and len(tasks) > 2
     until = time.perf_counter() + opts.parallel_min_seconds
-    try:
-        while tasks:
-            with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
-                for i, res in stream:
-                    if ckpt:
-                        ckpt.record(i, res)
-                    results[i] = res  # after the record (the count said on a stop is of saved blocks)
-                    line = rate.correction(len(results), len(blocks), estimated)
-                    if line:
-                        say(line)
-                    if progress:
-                        progress(len(results), len(blocks), res.cells)
-                    if spill and time.perf_counter() > until and len(results) < len(blocks) - 1:
-                        break
-            tasks = {i: t for i, t in tasks.items() if i not in results}
-            if tasks:  # spilled: the in-process run took longer than the estimate
-                spill, workers = False, min(cores, len(tasks))
-                backend.update(backend="local", workers=workers)
-                say(f"C3 takes longer than estimated: the {len(tasks):,} blocks left run on {workers} workers")
-    finally:
-        if client is not None:
-            client.close()
+    while tasks:
+        with contextlib.closing(map_blocks(p, payload, tasks, workers, client, opts.cluster_timeout)) as stream:
+            for i, res in stream:
+                if ckpt:
+                    ckpt.record(i, res)
+                results[i] = res  # after the record (the count said on a stop is of saved blocks)
+                line = rate.correction(len(results), len(blocks), estimated)
+                if line:
+                    say(line)
+                if progress:
+                    progress(len(results), len(blocks), res.cells)
+                if spill and time.perf_counter() > until and len(results) < len(blocks) - 1:
+                    break
+        tasks = {i: t for i, t in tasks.items() if i not in results}
+        if tasks:  # spilled: the in-process run took longer than the estimate
+            spill, workers = False, min(cores, len(tasks))
+            backend.update(backend="local", workers=workers)
+            say(f"C3 takes longer than estimated: the {len(tasks):,} blocks left run on {workers} workers")
     return total(results[i] for i in range(len(blocks)))
 
 
@@ -281,13 +277,18 @@ C2_BLOCKS_PER_WORKER = 8  # C2 on a pool: this many blocks per worker (a balance
 
 
 def initial_step(
-    loaded: Loaded, p: Problem, opts: Options, backend: dict, say: Callable[[str], None] = lambda s: None
+    loaded: Loaded,
+    p: Problem,
+    opts: Options,
+    backend: dict,
+    say: Callable[[str], None] = lambda s: None,
+    cluster: Cluster | None = None,
 ) -> CheckResult:
     """C2 in blocks of root initial cells: the first one here, timed; the rest here too unless they would
-    take ``parallel_min_seconds`` or more at that rate, then on a local pool of ``--workers`` (every core by
-    default; this process with ``--cluster``, whose workers get C3). The results add up order-free
-    (``InitialResult``), so the report is the same wherever each block ran."""
-    cores = 1 if opts.cluster else max(1, opts.workers or os.cpu_count() or 1)
+    take ``parallel_min_seconds`` or more at that rate, then on the cluster's workers (``--cluster``) or a
+    local pool of ``--workers`` (every core by default). The results add up order-free (``InitialResult``),
+    so the report is the same wherever each block ran."""
+    cores = max(1, cluster.workers if cluster is not None else opts.workers or os.cpu_count() or 1)
     blocks = initial_blocks(p, cores * C2_BLOCKS_PER_WORKER) if cores > 1 else []
     if len(blocks) <= 1:
         return check_c2(p, opts.chunk_size)
@@ -300,11 +301,15 @@ def initial_step(
     else:
         workers = min(cores, len(rest))
         backend["c2_workers"] = workers
+        if cluster is not None:
+            backend["c2_backend"] = "dask"
+        where = "the cluster's " if cluster is not None else ""
         say(
-            f"C2: the {len(rest):,} blocks after the first run on {workers} workers (about {left / workers:.0f} s "
-            "at the first block's rate)"
+            f"C2: the {len(rest):,} blocks after the first run on {where}{workers} workers (about "
+            f"{left / workers:.0f} s at the first block's rate)"
         )
-        parts.update(map_blocks(p, payload_of(loaded, p), rest, workers))
+        client = None if cluster is None else cluster.client
+        parts.update(map_blocks(p, payload_of(loaded, p), rest, workers, client, opts.cluster_timeout))
     return initial_result(p, functools.reduce(operator.add, (parts[i] for i in range(len(blocks)))))
 
 
@@ -420,6 +425,7 @@ def run(
     blocks = p.tcover.blocks(block_cells(p, opts.chunk_size))
     ckpt = checkpoint_for(loaded, opts, len(blocks))
     done = ckpt.open() if ckpt else {}
+    cluster: Cluster | None = None
     if ckpt:
         out.backend.update(checkpoint=str(ckpt.path), resumed_blocks=len(done), rejected_lines=ckpt.rejected)
         if ckpt.rejected:
@@ -443,17 +449,21 @@ def run(
         workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done))
         cost["estimated_seconds"] = round(est, 1)
         say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
-        c2 = initial_step(loaded, p, opts, out.backend, say)
+        if opts.cluster:  # one client for C2 and C3, every worker's code checked before any work
+            cluster = open_cluster(opts.cluster, opts.cluster_timeout, payload_of(loaded, p).fingerprint)
+        c2 = initial_step(loaded, p, opts, out.backend, say, cluster)
         require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
             return out.stopped(t0)
-        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend, say, est)
+        merged = grid_step(loaded, p, blocks, workers, opts, done, ckpt, progress, out.backend, say, est, cluster)
     except (KeyboardInterrupt, Terminated) as exc:  # in C3's calibration, in C2 or in C3: blocks may be saved
         raise resumable(exc, ckpt, len(done), len(blocks)) from None
     finally:
         if ckpt:
             ckpt.close()
+        if cluster is not None:
+            cluster.close()
     require_ieee("after C3")
     out.checks.append(c3_result(merged, p.refine))
     fail_c1_on_form_miss(c1, merged)
