@@ -100,7 +100,7 @@ def test_the_box_bounds_enclose_the_closed_loop_at_points_of_each_box(setup):
 
 def test_a_case_whose_code_affine_arithmetic_does_not_model_trains_on_the_estimate(monkeypatch):
     """A target step using a function forms do not have (here ``xp.tanh``) gets the first-order estimate,
-    said at the start; the trainer still runs its box losses."""
+    said at the start with the reason; the trainer still runs its box losses."""
     cfg = load_config("demo", None, "default", QUICK)
     pair = cases.load(cfg.case, cfg.constants)
     step = pair.target.step_fn
@@ -110,7 +110,9 @@ def test_a_case_whose_code_affine_arithmetic_does_not_model_trains_on_the_estima
 
     pair = dataclasses.replace(pair, target=dataclasses.replace(pair.target, step_fn=saturating))
     tr = T.Trainer(cfg, pair)
-    assert tr.box_bound == "estimate"
+    assert (
+        tr.box_bound == "estimate" and tr.box_bound_why == "Unsupported: xp.tanh is not supported by affine arithmetic"
+    )
     L = tr.box_losses(tr._t(_mid(tr)), tr._t(np.full((1, _mid(tr).shape[1]), 0.01)))
     assert set(L) == {"box", "box_b", "box_c", "box_d"} and all(torch.isfinite(v) for v in L.values())
 

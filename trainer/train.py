@@ -154,7 +154,7 @@ class Trainer:
             TCover(t, s, cfg.state_step, cfg.epsilon) if isinstance(self.tcover, CoordinateCover) else self.tcover
         )
         self.k_rounding = self.problem.k_error
-        self.box_bound = self._box_bound()
+        self.box_bound, self.box_bound_why = self._box_bound()
         blocks = self.train_cover.blocks(65536)
         order = (
             self.rng.permutation(len(blocks))
@@ -395,12 +395,12 @@ class Trainer:
         zero = like.sum() * 0
         return dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
 
-    def _box_bound(self) -> str:
-        """ "bound" when the case's code runs on trainer.bounds' forms (the certifier's closed-loop level),
-        else "estimate"; "off" on the uniform grid (no minimum steps), which nsr-certify checks with the
-        Lipschitz radii alone: the centre losses (``losses``) already aim at those margins."""
+    def _box_bound(self) -> tuple[str, str]:
+        """("bound", "") when the case's code runs on trainer.bounds' forms (the certifier's closed-loop
+        level), else ("estimate", why not); "off" on the uniform grid (no minimum steps), which nsr-certify
+        checks with the Lipschitz radii alone: the centre losses (``losses``) already aim at those margins."""
         if self.problem.refine is None:
-            return "off"
+            return "off", ""
         n, nh, m = self.t.n, self.s.n, self.s.m
         c = np.r_[(self.t.states.low + self.t.states.high) / 2, (self.s.states.low + self.s.states.high) / 2]
         c = np.r_[c, (self.s.inputs.low + self.s.inputs.high) / 2][None, :]
@@ -409,9 +409,11 @@ class Trainer:
                 lb = leaf_bounds(
                     self.z, self.k, self.t, self.s, self._t(c), self._t(np.full((1, n + nh + m), 1e-3)), 0.1, 0.0, 0.0
                 )
-            return "bound" if bool(torch.isfinite(lb.mb).all()) else "estimate"
-        except Exception:  # noqa: BLE001 - any failure of the case's code on forms: the estimate
-            return "estimate"
+        except Exception as exc:  # noqa: BLE001 - any failure of the case's code on forms: the estimate, said why
+            return "estimate", f"{type(exc).__name__}: {exc}"[:200]  # the console shows newlines as \\x0a
+        if not bool(torch.isfinite(lb.mb).all()):
+            return "estimate", "its bounds on a small box at the boxes' centre are not finite"
+        return "bound", ""
 
     def box_estimate(self, centre: torch.Tensor, half: torch.Tensor) -> dict[str, torch.Tensor]:
         """The box losses to first order, for cases whose code affine arithmetic does not model: a
@@ -855,8 +857,8 @@ def train(
     say(
         {
             "bound": "failing leaves train as boxes, bounded as nsr-certify's closed-loop level bounds them",
-            "estimate": "failing leaves train as boxes, to first order (the case's code does not run on affine "
-            "forms: an estimate)",
+            "estimate": "failing leaves train as boxes, to first order (an estimate: the case's code does not run "
+            f"on affine forms: {tr.box_bound_why})",
             "off": "uniform cells (no minimum steps): failing cells train at their centres with the Lipschitz "
             "radii nsr-certify checks them with",
         }[tr.box_bound]
