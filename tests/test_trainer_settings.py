@@ -282,7 +282,13 @@ def test_advice_names_the_failing_check_and_the_setting():
         0, 0.0, False, 0, 7, 100, True, 1.0, 1.0, sub_failed={"b_domain": 0, "c_output": 7, "d_relation": 2}
     )
     line = advice(tr, r)
-    assert "7 pairs fail C3 (c)" in line and "min_state_step" in line and "dominant root-cell term" in line
+    assert "7 pairs fail C3 (c)" in line and "dominant root-cell term" in line
+    assert tr.cfg.min_state_step is None  # uniform cells: the minimum steps are to be set, not shrunk
+    assert "set min_state_step and min_input_step" in line and "shrink" not in line
+    adaptive = Trainer(
+        load_config("linear", None, "default", {"min_state_step": 0.005, "min_input_step": 0.005}), cases.load("linear")
+    )
+    assert "shrink min_state_step / min_input_step" in advice(adaptive, r)
     r = RoundResult(0, 0.0, False, 3, 0, 100, True, 1.0, 1.0)
     assert "initial_step" in advice(tr, r)
 

@@ -783,10 +783,15 @@ ADVICE = {
     "c2": "C2 (initial cells related to a witness): shrink initial_step, or the source box (source_box)",
     "slack": "C0's output slack L_h L_x r + ... of the smallest cells is at least epsilon: shrink state_step "
     "and input_step (or min_state_step and min_input_step with adaptive cells)",
-    "b_domain": "C3 (b) successors inside X: widen the target's box in the case, or shrink min_state_step",
-    "c_output": "C3 (c) outputs within epsilon: shrink min_state_step / min_input_step, or raise epsilon",
-    "d_relation": "C3 (d) successors related: shrink min_state_step / min_input_step, or the source box",
+    "b_domain": "C3 (b) successors inside X: widen the target's box in the case, or {finer}",
+    "c_output": "C3 (c) outputs within epsilon: {finer}, or raise epsilon",
+    "d_relation": "C3 (d) successors related: {finer}, or the source box",
 }
+FINER = "shrink min_state_step / min_input_step"  # C3's advice with adaptive cells, and without:
+FINER_UNSET = (
+    "set min_state_step and min_input_step (adaptive cells: failing cells split down to them; "
+    "examples/pair_msd.py uses a sixteenth of state_step and input_step)"
+)
 
 
 def advice(tr: Trainer, rr: RoundResult) -> str:
@@ -810,7 +815,8 @@ def advice(tr: Trainer, rr: RoundResult) -> str:
         what = ADVICE["slack"]
     else:
         name = max(rr.sub_failed, key=rr.sub_failed.get) if rr.sub_failed else "c_output"
-        what = f"{rr.sub_failed.get(name, 0):,} pairs fail {ADVICE[name]}"
+        finer = FINER if tr.cfg.min_state_step is not None else FINER_UNSET
+        what = f"{rr.sub_failed.get(name, 0):,} pairs fail {ADVICE[name].format(finer=finer)}"
     return f"{what}; dominant root-cell term {dom} = {terms[dom]:.3g} (epsilon {tr.cfg.epsilon:g})"
 
 
