@@ -293,6 +293,19 @@ def test_advice_names_the_failing_check_and_the_setting():
     assert "initial_step" in advice(tr, r)
 
 
+def test_a_round_cut_by_the_budget_says_its_share_is_of_the_pairs_it_checked():
+    """A cut round's '100% pass' is of the few pairs it reached, not of the cover (a new user read it as a
+    pass that nsr-certify then failed): the line says how many pairs it checked."""
+    from trainer.cli import round_line
+    from trainer.train import RoundResult
+
+    full = RoundResult(3, 1.0, False, 0, 0, 1_000_000, True, 1.0, 1.0)
+    cut = RoundResult(3, 1.0, False, 0, 0, 1_381, True, 1.0, 1.0, complete=False)
+    assert "100.000% of (cell, input) pairs pass" in round_line(1, full, {"phase": "fit"}, 2.0)
+    line = round_line(1, cut, {"phase": "fit"}, 2.0)
+    assert "100.000% of the 1,381 (cell, input) pairs checked before the budget cut the round pass" in line
+
+
 # The issue-18 pairs end to end (nsr-train CASE --out D, then nsr-certify) take 20-30 minutes each on 2 cores:
 # a benchmark, not a test: python benchmarks/train_pairs.py pendulum (docs/reproduction.md section 8).
 

@@ -25,6 +25,22 @@ from cases.system import CONSTANT_SETS  # noqa: E402
 from formats.errors import exit_codes_help  # noqa: E402
 
 
+def round_line(n: int, rr, last: dict, left: float) -> str:
+    """One round's progress line; a round the budget cut says its pass share is of the pairs it checked."""
+    losses = " ".join(f"{k}={v:.3g}" for k, v in last.items() if k not in ("phase", "Lz", "LK"))
+    share = f"{100 * rr.fraction_passing:.3f}% of"
+    pairs = (
+        "(cell, input) pairs"
+        if rr.complete
+        else (f"the {rr.c3_pairs:,} (cell, input) pairs checked before the budget cut the round")
+    )
+    return (
+        f"round {n}: iteration {rr.iteration}, phase {last.get('phase')}, losses {losses}; "
+        f"L_z {rr.Lz:.3g}, L_K {rr.LK:.3g}; {share} {pairs} pass, "
+        f"{rr.c3_failed:,} fail, {rr.c2_failed} initial cells fail; {left:.1f} min left"
+    )
+
+
 def _default(key: str, text: str) -> str:
     """Help text with the built-in default of a setting (the case's defaults and --config come first)."""
     from trainer.config import TrainConfig
@@ -251,12 +267,7 @@ def _run(console: Console, cfg, pair, out: Path, resume: bool, quiet: bool, t0: 
 
     def on_round(rr, last):
         left = max(0.0, cfg.max_minutes - (time.perf_counter() - t0) / 60)
-        losses = " ".join(f"{k}={v:.3g}" for k, v in last.items() if k not in ("phase", "Lz", "LK"))
-        say(
-            f"round {len(tr_rounds) + 1}: iteration {rr.iteration}, phase {last.get('phase')}, losses {losses}; "
-            f"L_z {rr.Lz:.3g}, L_K {rr.LK:.3g}; {100 * rr.fraction_passing:.3f}% of (cell, input) pairs pass, "
-            f"{rr.c3_failed:,} fail, {rr.c2_failed} initial cells fail; {left:.1f} min left"
-        )
+        say(round_line(len(tr_rounds) + 1, rr, last, left))
         tr_rounds.append(rr)
 
     tr_rounds: list = []
