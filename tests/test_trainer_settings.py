@@ -293,6 +293,24 @@ def test_advice_names_the_failing_check_and_the_setting():
     assert "initial_step" in advice(tr, r)
 
 
+def test_a_target_input_box_too_small_for_the_guess_is_said_at_the_start():
+    """A new user's double integrator with U = [-5, 5] trained for minutes on an interface its clamp cut
+    (the guess asked for |u| up to 8 on its relation) with nothing pointing at U; the mass-spring-damper
+    of examples/ on U = [-4, 4] shows the same. The trainer says so at the start, naming U; on U = [-10, 10],
+    as shipped, it says nothing."""
+    import dataclasses
+
+    from cases.system import Box
+    from trainer.train import Trainer
+
+    cfg = load_config(str(ROOT / "examples" / "pair_msd.py"), None, "default", {})
+    pair = cases.load(cfg.case, cfg.constants)
+    assert Trainer(cfg, pair).guess_saturation() is None
+    narrow = dataclasses.replace(pair, target=dataclasses.replace(pair.target, inputs=Box([-4.0], [4.0])))
+    line = Trainer(cfg, narrow).guess_saturation()
+    assert line is not None and "U = [[-4.0, 4.0]]" in line and "K's clamp saturates" in line
+
+
 def test_a_round_cut_by_the_budget_says_its_share_is_of_the_pairs_it_checked():
     """A cut round's '100% pass' is of the few pairs it reached, not of the cover (a new user read it as a
     pass that nsr-certify then failed): the line says how many pairs it checked."""

@@ -37,6 +37,19 @@ class LinearGuess:
     lam: float
     pi: np.ndarray | None = None  # (n, nh): the relation's error coordinates are w = x - Pi xh
 
+    def inputs_outside(self, v: np.ndarray, low: np.ndarray, high: np.ndarray) -> tuple[float, np.ndarray] | None:
+        """Of the rows v = (x, x_hat, u_hat) inside the guess's relation (|faces . (x, x_hat)| <= bounds),
+        the share where the guess's interface, unclamped, leaves the target's input box [low, high], and its
+        largest |u| per input there; None when no row is inside. Where it leaves U, K's clamp saturates and
+        cannot cancel the mismatch: a target input box too small for the pair."""
+        nx = self.faces.shape[1]
+        inside = np.all(np.abs(v[:, :nx] @ self.faces.T) <= self.bounds, axis=1)
+        if not inside.any():
+            return None
+        u = v[inside] @ self.gains.T + self.bias
+        out = np.any((u < low) | (u > high), axis=1)
+        return float(out.mean()), np.abs(u).max(axis=0)
+
     def target_reach(self, source_box: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
         """An outer box of the target states the relation holds for some source state in ``source_box``
         (low, high): Pi xh over the box plus the error polytope's bounding box (each coordinate's

@@ -395,6 +395,28 @@ class Trainer:
         zero = like.sum() * 0
         return dict.fromkeys(("box", "box_b", "box_c", "box_d"), zero)
 
+    def guess_saturation(self, rows: int = 20_000) -> str | None:
+        """A line when the starting guess's interface leaves the target's input box U on more than 1 % of a
+        fixed sample of the training (cell, input) centres inside its relation, else None: training then
+        starts from an interface that K's clamp cuts, and no setting of the trainer's fixes that."""
+        if self.guess is None or not len(self.cx):
+            return None
+        rng = np.random.default_rng(0)
+        i, j = rng.integers(0, len(self.cx), rows), rng.integers(0, len(self.uc), rows)
+        got = self.guess.inputs_outside(
+            np.c_[self.cx[i], self.cxh[i], self.uc[j]], self.t.inputs.low, self.t.inputs.high
+        )
+        if got is None or got[0] <= 0.01:
+            return None
+        share, umax = got
+        box = [[float(a), float(b)] for a, b in zip(self.t.inputs.low, self.t.inputs.high)]
+        return (
+            f"the guess's interface leaves the target's input box U = {box} at {100 * share:.1f}% of the sampled "
+            f"related (cell, input) centres (it asks for |u| up to {', '.join(f'{m:.3g}' for m in umax)}): K's clamp "
+            "saturates there and cannot cancel the mismatch; widen U in the case if the system allows it, or "
+            "shrink the source box"
+        )
+
     def _box_bound(self) -> tuple[str, str]:
         """("bound", "") when the case's code runs on trainer.bounds' forms (the certifier's closed-loop
         level), else ("estimate", why not); "off" on the uniform grid (no minimum steps), which nsr-certify
@@ -860,6 +882,9 @@ def train(
             else "random weights"
         )
     )
+    saturation = tr.guess_saturation()
+    if saturation:
+        say(saturation)
     say(
         {
             "bound": "failing leaves train as boxes, bounded as nsr-certify's closed-loop level bounds them",
