@@ -868,7 +868,10 @@ def train(
     tr.failed = None
     if tr.coordinates is not None:
         pi = np.array(tr.coordinates.inverse)[: tr.t.n, : tr.s.n]
-        say(f"C3's root cells: {tr.tcover.candidates:,} boxes of xi = (x_hat, x - Pi x_hat), Pi = {pi.tolist()}")
+        say(
+            f"C3's root cells (nsr-certify's cover): {tr.tcover.candidates:,} boxes of xi = (x_hat, x - Pi x_hat), "
+            f"Pi = {pi.tolist()}; training cells are boxes of (x, x_hat), below"
+        )
     say(
         f"T-cover: {tr.train_cover.candidates:,} candidate cells, {len(tr.cx):,} held for training"
         + (" (a sample of the cover)" if tr.cover_sampled else "")
