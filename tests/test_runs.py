@@ -268,6 +268,23 @@ def test_the_estimate_is_of_the_blocks_left(monkeypatch):
     assert workers == 3  # asked for
 
 
+def test_c2s_estimate_is_its_first_blocks_rate_on_the_workers_it_will_get():
+    """C2's part of the estimate is its first block's time for every block, the blocks after the first
+    spread over the workers they will run on (a pool only where they take parallel_min_seconds or more
+    at that rate); it was z alone on one chunk, 10 times low on the double pendulum."""
+    import certifier.run.engine as E
+
+    blocks = [(i, i + 1) for i in range(16)]
+    long, short = E.C2Start(blocks, object(), 2.0, 2), E.C2Start(blocks, object(), 0.1, 2)
+    opts = E.Options(parallel_min_seconds=3.0)
+    assert long.rest_on_workers(opts) == 2 and long.estimate(opts) == 2.0 + 2.0 * 15 / 2
+    assert short.rest_on_workers(opts) == 1 and short.estimate(opts) == pytest.approx(0.1 * 16)
+    alone = E.C2Start(blocks, object(), 2.0, 1)
+    assert alone.rest_on_workers(opts) == 1 and alone.estimate(opts) == 2.0 * 16
+    cost = {"initial_pairs": 10**9}  # the z-alone estimate would need p: not used when C2 has blocks
+    assert E.estimate(None, cost, [(0, 1)] * 3, E.Options(workers=1), 0.5, 2, long)[2] == long.estimate(E.Options())
+
+
 @pytest.mark.slow  # two runs, one with a pool
 def test_c3_that_outruns_its_estimate_in_process_goes_to_a_pool(tmp_path, monkeypatch):
     """The estimate chose this process (here: forced), C3 runs past parallel_min_seconds (here 0) with

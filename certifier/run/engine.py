@@ -38,7 +38,7 @@ from certifier.cover.grids import t_cover
 from certifier.load import Loaded, with_spec
 from certifier.machine import require_ieee
 from certifier.problem import Problem, block_cells, plan
-from certifier.results import StepResult, total
+from certifier.results import InitialResult, StepResult, total
 from certifier.run.backends import Cluster, Payload, in_process, map_blocks, open_cluster, own_fingerprint
 from certifier.run.checkpoint import Checkpoint
 from certifier.run.crosscheck import crosscheck
@@ -149,17 +149,26 @@ def calibration_blocks(count: int, sample: int = CALIBRATION_BLOCKS) -> list[int
 
 
 def estimate(
-    p: Problem, cost: dict, blocks: list, opts: Options, first_seconds: float, remaining: int | None = None
+    p: Problem,
+    cost: dict,
+    blocks: list,
+    opts: Options,
+    first_seconds: float,
+    remaining: int | None = None,
+    c2: C2Start | None = None,
 ) -> tuple[int, float, float]:
     """(workers, estimated seconds, of which C2) from the mean time of the timed C3 blocks
-    (``first_seconds``) for the ``remaining`` blocks (all but one when not given) and z on one chunk of
-    C2 rows."""
-    rows = min(cost["initial_pairs"], opts.chunk_size)
-    tz = time.perf_counter()
-    if rows:
-        w = p.witnesses[np.arange(rows) % len(p.witnesses)]
-        p.zval(w, np.repeat(p.s0grid.centres(np.zeros((1, p.s0grid.counts.size), dtype=np.int64)), rows, 0))
-    c2_est = (time.perf_counter() - tz) * cost["initial_pairs"] / max(rows, 1)
+    (``first_seconds``) for the ``remaining`` blocks (all but one when not given), and C2 at its first
+    block's rate (``c2``), or where it has no blocks, from z on one chunk of C2 rows."""
+    if c2 is not None and c2.first is not None:
+        c2_est = c2.estimate(opts)
+    else:
+        rows = min(cost["initial_pairs"], opts.chunk_size)
+        tz = time.perf_counter()
+        if rows:
+            w = p.witnesses[np.arange(rows) % len(p.witnesses)]
+            p.zval(w, np.repeat(p.s0grid.centres(np.zeros((1, p.s0grid.counts.size), dtype=np.int64)), rows, 0))
+        c2_est = (time.perf_counter() - tz) * cost["initial_pairs"] / max(rows, 1)
     rest = len(blocks) - 1 if remaining is None else remaining
     workers = opts.workers or os.cpu_count() or 1
     workers = max(1, min(workers, rest)) if rest > 0 else 1
@@ -276,6 +285,41 @@ def grid_step(
 C2_BLOCKS_PER_WORKER = 8  # C2 on a pool: this many blocks per worker (a balance of their uneven halvings)
 
 
+@dataclass
+class C2Start:
+    """C2's blocks of root initial cells and the first one, run and timed before the time estimate (its
+    rate is C2's estimate); ``first`` is None where C2 has at most one root cell (it then runs whole)."""
+
+    blocks: list[tuple[int, int]]
+    first: InitialResult | None
+    seconds: float
+    cores: int  # where the blocks after the first may run: the cluster's workers, or the pool's
+
+    def rest_on_workers(self, opts: Options) -> int:
+        """How many workers the blocks after the first get (1: this process): a pool only where they would
+        take ``parallel_min_seconds`` or more at the first block's rate."""
+        rest = len(self.blocks) - 1
+        if self.first is None or self.cores < 2 or rest < 2 or self.seconds * rest < opts.parallel_min_seconds:
+            return 1
+        return min(self.cores, rest)
+
+    def estimate(self, opts: Options) -> float:
+        """C2's seconds in all at the first block's rate."""
+        rest = max(len(self.blocks) - 1, 0)
+        return self.seconds + self.seconds * rest / self.rest_on_workers(opts)
+
+
+def start_c2(p: Problem, opts: Options, cluster: Cluster | None = None) -> C2Start:
+    """C2's first block, timed (``C2Start``): C2_BLOCKS_PER_WORKER blocks per worker that may get them."""
+    cores = max(1, cluster.workers if cluster is not None else opts.workers or os.cpu_count() or 1)
+    blocks = initial_blocks(p, cores * C2_BLOCKS_PER_WORKER)
+    if len(blocks) <= 1:
+        return C2Start(blocks, None, 0.0, cores)
+    t0 = time.perf_counter()
+    first = initial_block(p, *blocks[0], opts.chunk_size)
+    return C2Start(blocks, first, time.perf_counter() - t0, cores)
+
+
 def initial_step(
     loaded: Loaded,
     p: Problem,
@@ -283,34 +327,32 @@ def initial_step(
     backend: dict,
     say: Callable[[str], None] = lambda s: None,
     cluster: Cluster | None = None,
+    start: C2Start | None = None,
 ) -> CheckResult:
-    """C2 in blocks of root initial cells: the first one here, timed; the rest here too unless they would
-    take ``parallel_min_seconds`` or more at that rate, then on the cluster's workers (``--cluster``) or a
-    local pool of ``--workers`` (every core by default). The results add up order-free (``InitialResult``),
-    so the report is the same wherever each block ran."""
-    cores = max(1, cluster.workers if cluster is not None else opts.workers or os.cpu_count() or 1)
-    blocks = initial_blocks(p, cores * C2_BLOCKS_PER_WORKER) if cores > 1 else []
-    if len(blocks) <= 1:
+    """C2 in blocks of root initial cells (``start``: the first one, run here and timed, ``start_c2``); the
+    rest here too unless they would take ``parallel_min_seconds`` or more at that rate, then on the
+    cluster's workers (``--cluster``) or a local pool of ``--workers`` (every core by default). The
+    results add up order-free (``InitialResult``), so the report is the same wherever each block ran."""
+    start = start_c2(p, opts, cluster) if start is None else start
+    if start.first is None:
         return check_c2(p, opts.chunk_size)
-    t0 = time.perf_counter()
-    parts = {0: initial_block(p, *blocks[0], opts.chunk_size)}
-    rest = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(blocks) if i}
-    left = (time.perf_counter() - t0) * len(rest)  # seconds of work at the first block's rate
-    if len(rest) < 2 or left < opts.parallel_min_seconds:
-        parts.update(in_process(p, rest))  # one block left would run here anyway (map_blocks)
+    parts = {0: start.first}
+    rest = {i: ("initial", a, b, opts.chunk_size) for i, (a, b) in enumerate(start.blocks) if i}
+    workers = start.rest_on_workers(opts)
+    if workers < 2:
+        parts.update(in_process(p, rest))
     else:
-        workers = min(cores, len(rest))
         backend["c2_workers"] = workers
         if cluster is not None:
             backend["c2_backend"] = "dask"
         where = "the cluster's " if cluster is not None else ""
         say(
             f"C2: the {len(rest):,} blocks after the first run on {where}{workers} workers (about "
-            f"{left / workers:.0f} s at the first block's rate)"
+            f"{start.seconds * len(rest) / workers:.0f} s at the first block's rate)"
         )
         client = None if cluster is None else cluster.client
         parts.update(map_blocks(p, payload_of(loaded, p), rest, workers, client, opts.cluster_timeout))
-    return initial_result(p, functools.reduce(operator.add, (parts[i] for i in range(len(blocks)))))
+    return initial_result(p, functools.reduce(operator.add, (parts[i] for i in range(len(start.blocks)))))
 
 
 def resumable(exc: BaseException, ckpt: Checkpoint | None, saved: int, count: int) -> BaseException:
@@ -446,12 +488,13 @@ def run(
         else:
             first_seconds = 0.0
             say(f"resuming from {ckpt.path}: {len(done):,} of {len(blocks):,} blocks already done")
-        workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done))
-        cost["estimated_seconds"] = round(est, 1)
-        say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
         if opts.cluster:  # one client for C2 and C3, every worker's code checked before any work
             cluster = open_cluster(opts.cluster, opts.cluster_timeout, payload_of(loaded, p).fingerprint)
-        c2 = initial_step(loaded, p, opts, out.backend, say, cluster)
+        c2_start = start_c2(p, opts, cluster)  # C2's first block: its rate is C2's estimate
+        workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done), c2_start)
+        cost["estimated_seconds"] = round(est, 1)
+        say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
+        c2 = initial_step(loaded, p, opts, out.backend, say, cluster, c2_start)
         require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
