@@ -312,7 +312,8 @@ def check_c2(p: Problem, chunk: int) -> CheckResult:
 def initial_blocks(p: Problem, count: int) -> list[tuple[int, int]]:
     """The root initial cells in ``count`` contiguous ranges of flat indices (fewer where there are fewer cells)."""
     n = p.s0grid.size
-    edges = sorted({round(i * n / max(1, min(count, n))) for i in range(max(1, min(count, n)) + 1)})
+    k = max(1, min(count, n))
+    edges = sorted({i * n // k for i in range(k + 1)})  # integers: a float edge past 2^53 cells loses cells
     return list(zip(edges[:-1], edges[1:]))
 
 

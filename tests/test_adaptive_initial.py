@@ -260,6 +260,17 @@ def test_c2_in_blocks_adds_up_to_c2_in_one_piece(tmp_path):
         assert _c2_fields(C.initial_result(p, merged)) == _c2_fields(whole)
 
 
+def test_c2_blocks_tile_the_cells_exactly_past_float_precision():
+    """Block edges are integer arithmetic: with float division a grid of 2^53 + 1 cells lost its last
+    cell, 2^53 + 3 indexed one past the grid and 10^17 + 7 lost 7 (helper-23)."""
+    from types import SimpleNamespace
+
+    for n in (2**53 + 1, 2**53 + 3, 10**17 + 7, 5, 1):
+        blocks = C.initial_blocks(SimpleNamespace(s0grid=SimpleNamespace(size=n)), 8)
+        assert blocks[0][0] == 0 and blocks[-1][1] == n and len(blocks) == min(8, n)
+        assert all(a[1] == b[0] and a[0] < a[1] for a, b in zip(blocks, blocks[1:]))
+
+
 def test_a_long_c2_runs_on_a_pool_with_the_same_result(tmp_path, monkeypatch):
     """C2's blocks after the first, timed one, would take parallel_min_seconds or more: they run on the local
     pool (said in the report's meta) and C2's result is the in-process one field by field; below it, C2
