@@ -179,6 +179,42 @@ def test_a_long_c2_runs_on_the_cluster_with_the_local_result(tmp_path, cluster):
     )
 
 
+def test_a_block_the_cluster_lost_is_a_cluster_error_not_a_result():
+    """A scheduler that dies mid-run cancels its futures (distributed's FutureCancelledError, a
+    concurrent.futures.CancelledError) or drops the connection (CommClosedError, an OSError): the run
+    stops with a ClusterError naming the block (exit 4), never a result or a bare cancellation."""
+    from concurrent.futures import CancelledError
+
+    from certifier.run.backends import ClusterError, dask_cluster
+
+    class Lost:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def done(self):
+            return True
+
+        def result(self):
+            raise self.exc
+
+        def cancel(self):
+            pass
+
+    class Client:
+        def __init__(self, exc):
+            self.exc = exc
+
+        def scheduler_info(self):
+            return {"workers": {"a": {}}}
+
+        def submit(self, *args, **kwargs):
+            return Lost(self.exc)
+
+    for exc in (CancelledError("scheduler-connection-lost"), OSError("comm closed")):
+        with pytest.raises(ClusterError, match="the cluster lost block 0"):
+            list(dask_cluster(Client(exc), None, {0: ("initial", 0, 1, 8)}, 60.0))
+
+
 def test_a_cluster_that_finishes_nothing_times_out_with_exit_4(tmp_path):
     model, manifest = build_linear(tmp_path)
     with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0", silence_logs=40) as empty:

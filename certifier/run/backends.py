@@ -25,7 +25,7 @@ import tempfile
 import time
 import uuid
 from collections.abc import Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, CancelledError, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,7 +329,11 @@ def dask_cluster(
             last = time.monotonic()
             for fut in done:
                 i = running.pop(fut)
-                yield i, fut.result()
+                try:
+                    res = fut.result()
+                except (CancelledError, OSError) as exc:  # the scheduler or the connection lost: not a result
+                    raise ClusterError(f"the cluster lost block {i}: {type(exc).__name__}: {exc}") from None
+                yield i, res
     finally:
         for fut in running:
             fut.cancel()
