@@ -322,6 +322,11 @@ def test_a_round_cut_by_the_budget_says_its_share_is_of_the_pairs_it_checked():
     assert "100.000% of (cell, input) pairs pass" in round_line(1, full, {"phase": "fit"}, 2.0)
     line = round_line(1, cut, {"phase": "fit"}, 2.0)
     assert "100.000% of the 1,381 (cell, input) pairs checked before the budget cut the round pass" in line
+    none = RoundResult(3, 1.0, False, 0, 0, 0, True, 1.0, 1.0, complete=False)  # cut before any pair
+    assert "no (cell, input) pair checked before the budget cut the round" in round_line(1, none, {}, 2.0)
+    assert none.fraction_passing == 0.0 and none.score > cut.score  # never the best attempt over a checked round
+    empty = RoundResult(3, 1.0, False, 0, 0, 0, True, 1.0, 1.0)  # a complete round with no pair (all out)
+    assert empty.fraction_passing == 1.0
 
 
 # The issue-18 pairs end to end (nsr-train CASE --out D, then nsr-certify) take 20-30 minutes each on 2 cores:

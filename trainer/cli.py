@@ -28,15 +28,18 @@ from formats.errors import exit_codes_help  # noqa: E402
 def round_line(n: int, rr, last: dict, left: float) -> str:
     """One round's progress line; a round the budget cut says its pass share is of the pairs it checked."""
     losses = " ".join(f"{k}={v:.3g}" for k, v in last.items() if k not in ("phase", "Lz", "LK"))
-    share = f"{100 * rr.fraction_passing:.3f}% of"
-    pairs = (
-        "(cell, input) pairs"
-        if rr.complete
-        else (f"the {rr.c3_pairs:,} (cell, input) pairs checked before the budget cut the round")
-    )
+    if rr.complete:
+        checked = f"{100 * rr.fraction_passing:.3f}% of (cell, input) pairs pass"
+    elif rr.c3_pairs:
+        checked = (
+            f"{100 * rr.fraction_passing:.3f}% of the {rr.c3_pairs:,} (cell, input) pairs checked before the budget "
+            "cut the round pass"
+        )
+    else:
+        checked = "no (cell, input) pair checked before the budget cut the round"
     return (
         f"round {n}: iteration {rr.iteration}, phase {last.get('phase')}, losses {losses}; "
-        f"L_z {rr.Lz:.3g}, L_K {rr.LK:.3g}; {share} {pairs} pass, "
+        f"L_z {rr.Lz:.3g}, L_K {rr.LK:.3g}; {checked}, "
         f"{rr.c3_failed:,} fail, {rr.c2_failed} initial cells fail; {left:.1f} min left"
     )
 

@@ -84,7 +84,11 @@ class RoundResult:
 
     @property
     def fraction_passing(self) -> float:
-        return 1.0 - self.c3_failed / max(self.c3_pairs, 1)
+        """The share of checked (cell, input) pairs that pass; a round the budget cut before any is 0, not 1
+        (it must not read, or score as the best attempt, as a round that passed everything)."""
+        if self.c3_pairs == 0:
+            return 1.0 if self.complete else 0.0
+        return 1.0 - self.c3_failed / self.c3_pairs
 
 
 def resolve_device(name: str) -> str:
