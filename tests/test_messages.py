@@ -194,16 +194,20 @@ class Clock:
 
 
 def test_rate_corrects_the_estimate_after_the_first_blocks():
+    """Measured from the first block finished in the run (here 20 s of pool start-up, which counted from
+    the start would say 4 times as much), once 5 % of the blocks and 2 s have passed since."""
     clock = Clock()
     rate = Rate(1, clock)  # block 0 done before (the calibration)
     assert rate.remaining(1, 101) is None
+    clock.t += 20.0
+    assert rate.correction(2, 101, 10.0) is None  # the first block here: the origin
     clock.t += 1.0
-    assert rate.correction(3, 101, 10.0) is None  # 2 of 100 blocks: not yet 5 %
+    assert rate.correction(4, 101, 10.0) is None  # 2 of 100 blocks since: not yet 5 %
     clock.t += 4.0
-    assert rate.remaining(6, 101) == pytest.approx(5.0 / 5 * 95)
-    line = rate.correction(6, 101, 10.0)
-    assert line and "about 95 s left" in line and "10 s in all" in line
-    assert rate.correction(7, 101, 10.0) is None  # once
+    assert rate.remaining(7, 101) == pytest.approx(5.0 / 5 * 94)
+    line = rate.correction(7, 101, 10.0)
+    assert line and "5 blocks in 5.0 s" in line and "about 94 s left" in line and "10 s in all" in line
+    assert rate.correction(8, 101, 10.0) is None  # once
 
 
 def test_plain_progress_line_shows_the_time_left():

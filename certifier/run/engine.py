@@ -179,34 +179,50 @@ def estimate(
 
 class Rate:
     """The remaining time from the rate measured on the blocks finished in this run: the estimate before
-    the run times one block (often 2-5x low on a busy machine), this one follows the run."""
+    the run times one block (often 2-5x low on a busy machine), this one follows the run. It is measured
+    from the first block finished here, not from the start: that block's time holds the pool's start-up
+    (spawning and loading every worker, seconds), which made a short run's correction 5x high."""
 
     CORRECT_SHARE = 0.05  # correct the estimate once this share of the blocks (and CORRECT_SECONDS) is done
     CORRECT_SECONDS = 2.0
 
     def __init__(self, done: int, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.clock, self.t0, self.done0 = clock, clock(), done
+        self.clock, self.done0 = clock, done
+        self.origin: tuple[float, int] | None = None  # (time, blocks done) at the first block finished here
         self.corrected = False
+
+    def _since_origin(self, done: int) -> tuple[int, float] | None:
+        """(blocks, seconds) since the first block finished here, which becomes the origin on first sight."""
+        if done <= self.done0:
+            return None
+        if self.origin is None:
+            self.origin = (self.clock(), done)
+            return None
+        return done - self.origin[1], self.clock() - self.origin[0]
 
     def remaining(self, done: int, total: int) -> float | None:
         """Seconds left for ``total - done`` blocks at the measured rate (None: nothing measured yet)."""
-        n = done - self.done0
-        if n <= 0:
+        got = self._since_origin(done)
+        if got is None or got[0] <= 0:
             return None
-        return (self.clock() - self.t0) / n * max(total - done, 0)
+        n, elapsed = got
+        return elapsed / n * max(total - done, 0)
 
     def correction(self, done: int, total: int, estimated: float | None) -> str | None:
         """Once, after the first blocks: the estimate corrected from the measured rate, as a line."""
         if self.corrected or done >= total:
             return None
-        n, elapsed = done - self.done0, self.clock() - self.t0
+        got = self._since_origin(done)
+        if got is None:
+            return None
+        n, elapsed = got
         if n < max(1, math.ceil(self.CORRECT_SHARE * (total - self.done0))) or elapsed < self.CORRECT_SECONDS:
             return None
         self.corrected = True
         before = "" if estimated is None else f" (the estimate before the run: {estimated:.0f} s in all)"
         return (
             f"estimated time corrected from the measured rate ({n:,} blocks in {elapsed:.1f} s): "
-            f"about {self.remaining(done, total):.0f} s left for C3{before}"
+            f"about {elapsed / n * max(total - done, 0):.0f} s left for C3{before}"
         )
 
 
