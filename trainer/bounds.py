@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import torch
 
-from certifier.bounds.affine import Unsupported, _axis, _Namespace
+from certifier.bounds.affine import Form, Unsupported, _axis, _Namespace
 
 
 class TForm:
@@ -75,10 +75,7 @@ class TForm:
     def __float__(self) -> float:
         raise Unsupported("a case converted a value to float")
 
-    def _compared(self, other) -> bool:
-        raise Unsupported("a case compared a value (==, <, ... of an affine form)")
-
-    __eq__ = __ne__ = __lt__ = __le__ = __gt__ = __ge__ = _compared  # as certifier.bounds.affine.Form
+    __eq__ = __ne__ = __lt__ = __le__ = __gt__ = __ge__ = Form._compared  # refused, as the certifier's forms
     __hash__ = object.__hash__
 
     def _like(self, v) -> TForm:

@@ -205,7 +205,10 @@ class Rate:
         got = self._since_origin(done)
         if got is None or got[0] <= 0:
             return None
-        n, elapsed = got
+        return self._left(*got, done, total)
+
+    @staticmethod
+    def _left(n: int, elapsed: float, done: int, total: int) -> float:
         return elapsed / n * max(total - done, 0)
 
     def correction(self, done: int, total: int, estimated: float | None) -> str | None:
@@ -222,7 +225,7 @@ class Rate:
         before = "" if estimated is None else f" (the estimate before the run: {estimated:.0f} s in all)"
         return (
             f"estimated time corrected from the measured rate ({n:,} blocks in {elapsed:.1f} s): "
-            f"about {elapsed / n * max(total - done, 0):.0f} s left for C3{before}"
+            f"about {self._left(n, elapsed, done, total):.0f} s left for C3{before}"
         )
 
 
@@ -340,16 +343,15 @@ def initial_step(
     loaded: Loaded,
     p: Problem,
     opts: Options,
+    start: C2Start,
     backend: dict,
     say: Callable[[str], None] = lambda s: None,
     cluster: Cluster | None = None,
-    start: C2Start | None = None,
 ) -> CheckResult:
     """C2 in blocks of root initial cells (``start``: the first one, run here and timed, ``start_c2``); the
     rest here too unless they would take ``parallel_min_seconds`` or more at that rate, then on the
     cluster's workers (``--cluster``) or a local pool of ``--workers`` (every core by default). The
     results add up order-free (``InitialResult``), so the report is the same wherever each block ran."""
-    start = start_c2(p, opts, cluster) if start is None else start
     if start.first is None:
         return check_c2(p, opts.chunk_size)
     parts = {0: start.first}
@@ -510,7 +512,7 @@ def run(
         workers, est, c2_est = estimate(p, cost, blocks, opts, first_seconds, len(blocks) - len(done), c2_start)
         cost["estimated_seconds"] = round(est, 1)
         say(f"estimated time: {est:.0f} s (C2 about {c2_est:.0f} s; C3 on {workers} worker(s), {len(blocks):,} blocks)")
-        c2 = initial_step(loaded, p, opts, out.backend, say, cluster, c2_start)
+        c2 = initial_step(loaded, p, opts, c2_start, out.backend, say, cluster)
         require_ieee("after C2")
         out.checks.append(c2)
         if not c2.passed and opts.fail_fast:
